@@ -1,0 +1,100 @@
+"""Frames as range images, and the torch Dataset of (low-res, high-res) training pairs in network space."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from flashsr.io import ScanFileError, read_range_image, read_scan, scan_suffix
+from flashsr.projection import clip_range, downsample, project, to_network
+from flashsr.sensors import Sensor
+
+
+def load_range_image(path: "str | Path", sensor: Sensor, *, columns: int | None = None) -> np.ndarray:
+    """A frame as an ``(H, W)`` float32 range image in metres for ``sensor``.
+
+    Scan files are projected with :func:`flashsr.projection.project`; a ``.npy`` range image (from
+    ``flashsr prepare`` or a destaggered Ouster image) is read as is and must match the sensor's shape.
+    """
+    path = Path(path)
+    if scan_suffix(path) == ".npy":
+        arr = np.load(path, mmap_mode="r", allow_pickle=False) if path.is_file() else None
+        if arr is not None and arr.ndim == 2 and arr.shape == (sensor.beams, sensor.width):
+            return read_range_image(path)
+        if arr is not None and arr.ndim == 3 and arr.shape[:2] == (sensor.beams, sensor.width):
+            return np.ascontiguousarray(read_range_image(path)[..., 0])
+        if arr is not None and (arr.ndim == 2 and arr.shape[1] > 16 or arr.ndim == 3):
+            raise ScanFileError(path, f"range image of shape {arr.shape} does not match sensor {sensor.name!r} "
+                                      f"({sensor.beams}, {sensor.width})")
+    return project(read_scan(path, columns=columns), sensor).range
+
+
+@dataclass
+class Augment:
+    """Training augmentations on the full-resolution image (applied before beam down-sampling).
+
+    Attributes:
+        roll: roll the image by a random number of columns (a rotation of the sensor about z).
+        flip: mirror the azimuth axis with probability 0.5.
+        crop_width: keep a random window of this many columns (None: full width).
+    """
+
+    roll: bool = True
+    flip: bool = True
+    crop_width: int | None = None
+
+    def __call__(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if self.roll:
+            image = np.roll(image, int(rng.integers(image.shape[-1])), axis=-1)
+        if self.flip and rng.random() < 0.5:
+            image = image[..., ::-1]
+        if self.crop_width is not None and self.crop_width < image.shape[-1]:
+            start = int(rng.integers(image.shape[-1] - self.crop_width + 1))
+            image = image[..., start:start + self.crop_width]
+        return np.ascontiguousarray(image)
+
+
+class RangePairDataset(Dataset):
+    """(low-res, high-res) range-image pairs in network space, one per frame.
+
+    Item ``i`` is ``(low, high)``: ``high`` is ``(1, H, W)`` float32 ``log1p(r / 80)`` of frame ``i`` (pixels
+    outside ``range_window`` metres set to 0, empty), ``low`` is ``(1, H / factor, W)`` rows ``offset::factor``
+    of it. With ``augment``, each item draws its augmentation from a generator seeded by ``(seed, epoch, i)``, so
+    a run is reproducible and resumable (call :meth:`set_epoch`).
+    """
+
+    def __init__(self, files: Sequence["str | Path"], sensor: Sensor, *, factor: int = 4, offset: int = 0,
+                 augment: Augment | None = None, range_window: tuple[float, float] | None = None,
+                 seed: int = 0, columns: int | None = None):
+        if not files:
+            raise ValueError("RangePairDataset needs at least one file")
+        if sensor.beams % factor:
+            raise ValueError(f"sensor {sensor.name!r} has {sensor.beams} beams, not divisible by factor {factor}")
+        self.files = [Path(f) for f in files]
+        self.sensor, self.factor, self.offset = sensor, factor, offset
+        self.augment, self.range_window, self.seed, self.columns = augment, range_window, seed, columns
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def range_image(self, i: int) -> np.ndarray:
+        """Frame ``i`` in metres, ``(H, W)``, windowed but not augmented."""
+        image = load_range_image(self.files[i], self.sensor, columns=self.columns)
+        if self.range_window is not None:
+            image = clip_range(image, *self.range_window)
+        return image
+
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        image = self.range_image(i)
+        if self.augment is not None:
+            image = self.augment(image, np.random.default_rng([self.seed, self.epoch, i]))
+        high = torch.from_numpy(to_network(image))[None]
+        return downsample(high, self.factor, self.offset).contiguous(), high

@@ -1,0 +1,75 @@
+"""Split a dataset by drive/sequence, reproducibly, and refuse splits that share a drive (SPEC 6: TULIP's leak)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from flashsr.data.layouts import find_scans, group_of
+from flashsr.io import write_text_atomic
+
+SPLITS = ("train", "val", "test")
+
+
+def split_groups(groups: list[str], fractions: tuple[float, float, float], seed: int) -> dict[str, list[str]]:
+    """Assign whole groups to train/val/test with a seeded shuffle; every non-zero fraction gets >= 1 group."""
+    if len(fractions) != 3 or any(f < 0 for f in fractions) or not np.isclose(sum(fractions), 1.0):
+        raise ValueError(f"fractions must be three non-negative numbers summing to 1, got {fractions}")
+    uniq = sorted(set(groups))
+    needed = sum(f > 0 for f in fractions)
+    if len(uniq) < needed:
+        raise ValueError(f"only {len(uniq)} drive/sequence group(s) ({', '.join(uniq)}) for {needed} non-empty "
+                         "splits; splitting by drive needs at least one group per split")
+    order = list(np.random.default_rng(seed).permutation(uniq))
+    counts = [int(round(f * len(uniq))) if f > 0 else 0 for f in fractions]
+    for i, f in enumerate(fractions):  # every requested split gets a group, train takes the remainder
+        if f > 0 and counts[i] == 0:
+            counts[i] = 1
+    counts[0] = len(uniq) - counts[1] - counts[2]
+    if counts[0] < (1 if fractions[0] > 0 else 0):
+        raise ValueError(f"cannot split {len(uniq)} groups as {fractions}")
+    out, start = {}, 0
+    for name, n in zip(SPLITS, counts):
+        out[name] = sorted(order[start:start + n])
+        start += n
+    return out
+
+
+def check_disjoint(splits: dict[str, list[Path]]) -> None:
+    """Raise ``ValueError`` if two splits share a file or a drive/sequence group."""
+    seen: dict[str, str] = {}
+    for name, files in splits.items():
+        for g in {group_of(f) for f in files}:
+            if g in seen and seen[g] != name:
+                raise ValueError(f"splits {seen[g]!r} and {name!r} share drive/sequence {g!r}: frames would leak")
+            seen[g] = name
+
+
+def split_dataset(root: "str | Path", out_dir: "str | Path", seed: int = 0,
+                  fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)) -> dict[str, list[str]]:
+    """Write ``train.txt``, ``val.txt``, ``test.txt`` (paths relative to ``root``) and ``split.json`` to ``out_dir``."""
+    root = Path(root)
+    files = find_scans(root)
+    if not files:
+        raise ValueError(f"{root}: no scan files found")
+    groups = split_groups([group_of(f) for f in files], fractions, seed)
+    lists = {name: [f for f in files if group_of(f) in set(groups[name])] for name in SPLITS}
+    check_disjoint(lists)
+    out_dir = Path(out_dir)
+    for name in SPLITS:
+        write_text_atomic(out_dir / f"{name}.txt", "".join(f"{f.relative_to(root)}\n" for f in lists[name]))
+    meta = {"root": str(root.resolve()), "seed": seed, "fractions": list(fractions), "groups": groups,
+            "frames": {k: len(v) for k, v in lists.items()}}
+    write_text_atomic(out_dir / "split.json", json.dumps(meta, indent=2))
+    return groups
+
+
+def read_split(list_file: "str | Path", root: "str | Path | None" = None) -> list[Path]:
+    """Read a split list (one path per line, relative to ``root`` or to the list's folder's ``split.json`` root)."""
+    list_file = Path(list_file)
+    if root is None:
+        meta = list_file.parent / "split.json"
+        root = json.loads(meta.read_text())["root"] if meta.is_file() else list_file.parent
+    lines = [ln.strip() for ln in list_file.read_text().splitlines() if ln.strip()]
+    return [Path(root) / ln for ln in lines]

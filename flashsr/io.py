@@ -1,0 +1,365 @@
+"""Scan files: read and write point clouds, validated, written atomically, never over an input.
+
+Readers (by suffix): KITTI ``.bin`` (float32 x, y, z, intensity), nuScenes ``.pcd.bin`` (float32 x5), ``.npy``
+(``(N, >=3)`` points, or an ``(H, W)`` / ``(H, W, C)`` range image with channel 0 = metres), ``.pcd`` (ASCII and
+binary), ``.ply`` (ASCII and binary). Writers: ``.bin``, ``.pcd`` (binary), ``.ply`` (binary little-endian), ``.npy``.
+
+Policy for bad data: files that are empty, truncated or of the wrong shape raise :class:`ScanFileError` naming the
+file and the problem. Points with NaN/Inf coordinates are dropped with a warning by default
+(``nonfinite="drop"``), or raise with ``nonfinite="error"``.
+"""
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+import warnings
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator, Literal
+
+import numpy as np
+
+SCAN_SUFFIXES = (".bin", ".npy", ".pcd", ".ply")
+
+
+class ScanFileError(ValueError):
+    """A scan file that cannot be used; the message names the file and the problem."""
+
+    def __init__(self, path: "str | Path", problem: str):
+        super().__init__(f"{path}: {problem}")
+        self.path = Path(path)
+
+
+def scan_suffix(path: "str | Path") -> str:
+    """The scan format of ``path``: ``.pcd.bin``, ``.bin``, ``.npy``, ``.pcd`` or ``.ply``."""
+    name = Path(path).name.lower()
+    if name.endswith(".pcd.bin"):
+        return ".pcd.bin"
+    return Path(name).suffix
+
+
+def is_scan_file(path: "str | Path") -> bool:
+    return scan_suffix(path) in SCAN_SUFFIXES + (".pcd.bin",)
+
+
+def read_scan(path: "str | Path", *, columns: int | None = None,
+              nonfinite: Literal["drop", "error"] = "drop") -> np.ndarray:
+    """Read a point cloud file into ``(N, C)`` float32, ``C >= 3`` (x, y, z metres, then intensity and extras).
+
+    Args:
+        path: the file; the format comes from its suffix.
+        columns: float32 values per point for raw ``.bin`` files (default 4 for ``.bin``, 5 for ``.pcd.bin``).
+        nonfinite: ``"drop"`` points with NaN/Inf coordinates (with a warning) or ``"error"``.
+
+    A ``.npy`` range image cannot be read as points without a sensor: use :func:`read_range_image`.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ScanFileError(path, "no such file")
+    size = path.stat().st_size
+    if size == 0:
+        raise ScanFileError(path, "file is empty")
+    kind = scan_suffix(path)
+    if kind in (".bin", ".pcd.bin"):
+        pts = _read_raw(path, size, columns or (5 if kind == ".pcd.bin" else 4))
+    elif kind == ".npy":
+        pts = _load_npy(path)
+        if not _looks_like_points(pts):
+            raise ScanFileError(path, f"array of shape {pts.shape} looks like a range image, not (N, >=3) points; "
+                                      "use read_range_image() or pass --sensor to project it")
+    elif kind == ".pcd":
+        pts = _read_pcd(path)
+    elif kind == ".ply":
+        pts = _read_ply(path)
+    else:
+        raise ScanFileError(path, f"unknown scan format {kind!r}; supported: .bin, .pcd.bin, .npy, .pcd, .ply")
+    return _validate_points(path, np.asarray(pts, dtype=np.float32), nonfinite)
+
+
+def read_range_image(path: "str | Path") -> np.ndarray:
+    """Read an ``(H, W)`` or ``(H, W, C)`` range-image ``.npy`` (channel 0 = metres, 0 = empty) as float32."""
+    path = Path(path)
+    if not path.is_file():
+        raise ScanFileError(path, "no such file")
+    img = _load_npy(path)
+    if img.ndim not in (2, 3) or _looks_like_points(img):
+        raise ScanFileError(path, f"expected an (H, W) or (H, W, C) range image, got shape {img.shape}")
+    img = np.asarray(img, dtype=np.float32)
+    if not np.isfinite(img).all():
+        raise ScanFileError(path, "range image contains NaN or Inf")
+    if (img[..., 0] if img.ndim == 3 else img).min() < 0:
+        raise ScanFileError(path, "range image has negative ranges")
+    return img
+
+
+def _looks_like_points(arr: np.ndarray) -> bool:
+    return arr.ndim == 2 and 3 <= arr.shape[1] <= 16 and arr.shape[0] > arr.shape[1]
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise ScanFileError(path, f"not a readable .npy file ({e})") from None
+    if not np.issubdtype(arr.dtype, np.number):
+        raise ScanFileError(path, f"dtype {arr.dtype} is not numeric")
+    if arr.size == 0:
+        raise ScanFileError(path, "array is empty")
+    return arr
+
+
+def _read_raw(path: Path, size: int, columns: int) -> np.ndarray:
+    record = 4 * columns
+    if size % record:
+        hints = [c for c in (3, 4, 5, 6) if c != columns and size % (4 * c) == 0]
+        hint = f"; the size fits {hints[0]} columns (pass columns={hints[0]})" if hints else ""
+        raise ScanFileError(path, f"size {size} bytes is not a multiple of the {record}-byte record "
+                                  f"({columns} float32 per point){hint}")
+    return np.fromfile(path, dtype="<f4").reshape(-1, columns)
+
+
+def _validate_points(path: Path, pts: np.ndarray, nonfinite: str) -> np.ndarray:
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise ScanFileError(path, f"points must be (N, >=3), got shape {pts.shape}")
+    if len(pts) == 0:
+        raise ScanFileError(path, "file holds no points")
+    bad = ~np.isfinite(pts[:, :3]).all(axis=1)
+    if bad.any():
+        if nonfinite == "error":
+            raise ScanFileError(path, f"{int(bad.sum())} points have NaN/Inf coordinates")
+        warnings.warn(f"{path}: dropped {int(bad.sum())} of {len(pts)} points with NaN/Inf coordinates")
+        pts = pts[~bad]
+        if len(pts) == 0:
+            raise ScanFileError(path, "no finite points left")
+    return np.ascontiguousarray(pts)
+
+
+# --- PCD ---------------------------------------------------------------------------------------------------------
+
+_PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",
+              ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
+
+
+def _pick_xyzi(path: Path, names: list[str], table: np.ndarray) -> np.ndarray:
+    missing = [c for c in "xyz" if c not in names]
+    if missing:
+        raise ScanFileError(path, f"fields {missing} missing (has {names})")
+    cols = [table[:, names.index(c)] for c in "xyz"]
+    for inten in ("intensity", "reflectance", "reflectivity", "i"):
+        if inten in names:
+            cols.append(table[:, names.index(inten)])
+            break
+    return np.stack(cols, axis=1)
+
+
+def _read_pcd(path: Path) -> np.ndarray:
+    data = path.read_bytes()
+    header: dict[str, list[str]] = {}
+    pos = 0
+    while True:
+        end = data.find(b"\n", pos)
+        if end < 0:
+            raise ScanFileError(path, "PCD header has no DATA line")
+        line = data[pos:end].decode("ascii", errors="replace").strip()
+        pos = end + 1
+        if not line or line.startswith("#"):
+            continue
+        key, *vals = line.split()
+        header[key.upper()] = vals
+        if key.upper() == "DATA":
+            break
+    try:
+        names = header["FIELDS"]
+        sizes = [int(s) for s in header["SIZE"]]
+        types = header["TYPE"]
+        counts = [int(c) for c in header.get("COUNT", ["1"] * len(names))]
+        n = int(header["POINTS"][0]) if "POINTS" in header else int(header["WIDTH"][0]) * int(header["HEIGHT"][0])
+    except (KeyError, ValueError, IndexError) as e:
+        raise ScanFileError(path, f"malformed PCD header ({e})") from None
+    if not (len(names) == len(sizes) == len(types) == len(counts)):
+        raise ScanFileError(path, "PCD header FIELDS/SIZE/TYPE/COUNT lengths differ")
+    if n == 0:
+        raise ScanFileError(path, "PCD holds no points")
+    fmt = header["DATA"][0].lower()
+    flat: list[str] = []
+    dtypes = []
+    for name, size, typ, count in zip(names, sizes, types, counts):
+        if (typ, size) not in _PCD_TYPES:
+            raise ScanFileError(path, f"unsupported PCD field type {typ}{size}")
+        for k in range(count):
+            flat.append(name if count == 1 else f"{name}{k}")
+            dtypes.append(("<" + _PCD_TYPES[(typ, size)]))
+    if fmt == "ascii":
+        try:
+            table = np.loadtxt(data[pos:].decode("ascii").splitlines(), dtype=np.float64, ndmin=2)
+        except ValueError as e:
+            raise ScanFileError(path, f"bad ASCII PCD body ({e})") from None
+        if table.shape != (n, len(flat)):
+            raise ScanFileError(path, f"ASCII PCD body is {table.shape}, header says ({n}, {len(flat)})")
+    elif fmt == "binary":
+        rec = np.dtype([(f"f{i}", t) for i, t in enumerate(dtypes)])
+        if len(data) - pos < n * rec.itemsize:
+            raise ScanFileError(path, f"binary PCD body truncated: {len(data) - pos} bytes for {n} points of "
+                                      f"{rec.itemsize} bytes")
+        body = np.frombuffer(data, dtype=rec, count=n, offset=pos)
+        table = np.stack([body[f"f{i}"].astype(np.float64) for i in range(len(flat))], axis=1)
+    else:
+        raise ScanFileError(path, f"PCD DATA {fmt!r} not supported (ascii and binary are)")
+    return _pick_xyzi(path, flat, table)
+
+
+def _write_pcd(f, points: np.ndarray) -> None:
+    names = ["x", "y", "z", "intensity"][: points.shape[1]] + [f"extra{i}" for i in range(points.shape[1] - 4)]
+    c = len(names)
+    header = ("# .PCD v0.7 - written by flashsr\nVERSION 0.7\n"
+              f"FIELDS {' '.join(names)}\nSIZE {' '.join(['4'] * c)}\nTYPE {' '.join(['F'] * c)}\n"
+              f"COUNT {' '.join(['1'] * c)}\nWIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
+              f"POINTS {len(points)}\nDATA binary\n")
+    f.write(header.encode("ascii"))
+    f.write(np.ascontiguousarray(points, dtype="<f4").tobytes())
+
+
+# --- PLY ---------------------------------------------------------------------------------------------------------
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def _read_ply(path: Path) -> np.ndarray:
+    data = path.read_bytes()
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise ScanFileError(path, "not a PLY file (no 'ply' magic or no end_header)")
+    body_start = data.find(b"\n", end) + 1
+    lines = data[:end].decode("ascii", errors="replace").splitlines()
+    fmt, n, props, in_vertex, before = None, 0, [], False, 0
+    for line in lines:
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "format":
+            fmt = parts[1]
+        elif parts[0] == "element":
+            in_vertex = parts[1] == "vertex"
+            if in_vertex:
+                n = int(parts[2])
+            elif n == 0:
+                before += 1  # an element before the vertices: unsupported below
+        elif parts[0] == "property" and in_vertex:
+            if parts[1] == "list":
+                raise ScanFileError(path, "list properties on vertices are not supported")
+            if parts[1] not in _PLY_TYPES:
+                raise ScanFileError(path, f"unknown PLY type {parts[1]!r}")
+            props.append((parts[2], _PLY_TYPES[parts[1]]))
+    if before:
+        raise ScanFileError(path, "PLY elements before 'vertex' are not supported")
+    if n == 0:
+        raise ScanFileError(path, "PLY holds no vertices")
+    names = [p[0] for p in props]
+    if fmt == "ascii":
+        rows = data[body_start:].decode("ascii").split("\n")[:n]
+        try:
+            table = np.loadtxt(rows, dtype=np.float64, ndmin=2)
+        except ValueError as e:
+            raise ScanFileError(path, f"bad ASCII PLY body ({e})") from None
+        if table.shape != (n, len(names)):
+            raise ScanFileError(path, f"ASCII PLY body is {table.shape}, header says ({n}, {len(names)})")
+    elif fmt in ("binary_little_endian", "binary_big_endian"):
+        order = "<" if fmt == "binary_little_endian" else ">"
+        rec = np.dtype([(name, order + t) for name, t in props])
+        if len(data) - body_start < n * rec.itemsize:
+            raise ScanFileError(path, f"binary PLY body truncated: {len(data) - body_start} bytes for {n} "
+                                      f"vertices of {rec.itemsize} bytes")
+        body = np.frombuffer(data, dtype=rec, count=n, offset=body_start)
+        table = np.stack([body[name].astype(np.float64) for name in names], axis=1)
+    else:
+        raise ScanFileError(path, f"unknown PLY format {fmt!r}")
+    return _pick_xyzi(path, names, table)
+
+
+def _write_ply(f, points: np.ndarray) -> None:
+    names = ["x", "y", "z", "intensity"][: points.shape[1]] + [f"extra{i}" for i in range(points.shape[1] - 4)]
+    header = "ply\nformat binary_little_endian 1.0\ncomment written by flashsr\n" \
+             f"element vertex {len(points)}\n" + "".join(f"property float {n}\n" for n in names) + "end_header\n"
+    f.write(header.encode("ascii"))
+    f.write(np.ascontiguousarray(points, dtype="<f4").tobytes())
+
+
+# --- writing -----------------------------------------------------------------------------------------------------
+
+@contextmanager
+def atomic_write(path: "str | Path", *, overwrite: bool = False) -> Iterator:
+    """Open a temporary file next to ``path`` for binary writing; rename it onto ``path`` only on success.
+
+    Refuses (``FileExistsError``) to replace an existing file unless ``overwrite``; a failed write leaves no
+    partial file behind.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path}: exists; refusing to overwrite")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_text_atomic(path: "str | Path", text: str, *, overwrite: bool = True) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically (see :func:`atomic_write`)."""
+    with atomic_write(path, overwrite=overwrite) as f:
+        f.write(text.encode("utf-8"))
+
+
+def write_scan(path: "str | Path", points: np.ndarray, *, overwrite: bool = False) -> Path:
+    """Write ``(N, >=3)`` points to ``path`` (format by suffix), atomically.
+
+    ``.bin`` always holds 4 float32 columns (x, y, z, intensity; intensity 0 when absent, extra columns dropped)
+    so that KITTI readers accept it; ``.pcd``/``.ply``/``.npy`` keep every column. Existing files are never
+    replaced unless ``overwrite=True``.
+    """
+    path = Path(path)
+    points = np.asarray(points, dtype=np.float32)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"points must be (N, >=3), got shape {points.shape}")
+    kind = scan_suffix(path)
+    with atomic_write(path, overwrite=overwrite) as f:
+        if kind == ".bin":
+            out = np.zeros((len(points), 4), dtype="<f4")
+            out[:, : min(4, points.shape[1])] = points[:, :4]
+            f.write(out.tobytes())
+        elif kind == ".npy":
+            np.save(f, points)
+        elif kind == ".pcd":
+            _write_pcd(f, points)
+        elif kind == ".ply":
+            _write_ply(f, points)
+        else:
+            raise ValueError(f"{path}: cannot write format {kind!r}; use .bin, .pcd, .ply or .npy")
+    return path
+
+
+def same_file(a: "str | Path", b: "str | Path") -> bool:
+    """True if ``a`` and ``b`` name the same existing file (hard links and symlinks included)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+_SAFE_STEM = re.compile(r"[^A-Za-z0-9._+-]")
+
+
+def output_name(input_path: "str | Path", suffix: str) -> str:
+    """File name for the output of ``input_path`` with format ``suffix`` (``.bin``, ``.pcd``, ...)."""
+    name = Path(input_path).name
+    kind = scan_suffix(name)
+    stem = name[: -len(kind)] if kind and name.lower().endswith(kind) else Path(name).stem
+    return _SAFE_STEM.sub("_", stem) + suffix

@@ -1,0 +1,259 @@
+"""Points <-> range images, beam down-sampling and the network-space transform.
+
+Conventions (SPEC 2): a range image is ``(H, W)`` float32 metres with 0 for "no return". Rows follow
+``sensor.row0``; columns follow ``sensor.azimuth``. Points are ``(N, >=3)`` float32 ``x, y, z[, intensity, ...]``
+in the sensor frame, metres.
+
+Every function here is vectorised; none loops over points.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, TypeVar
+
+import numpy as np
+import torch
+
+from flashsr.sensors import Sensor
+
+Array = TypeVar("Array", np.ndarray, torch.Tensor)
+
+#: Range scale of the network space: ``y = log1p(r / NETWORK_SCALE)`` (TULIP/FLASH).
+NETWORK_SCALE = 80.0
+
+
+@dataclass
+class RangeImage:
+    """Result of :func:`project`.
+
+    Attributes:
+        range: ``(H, W)`` float32 metres, 0 where empty.
+        index: ``(H, W)`` int64 index of the point that filled each pixel, -1 where empty.
+        intensity: ``(H, W)`` float32 intensity of that point (4th column), or None when not asked for.
+    """
+
+    range: np.ndarray
+    index: np.ndarray
+    intensity: np.ndarray | None = None
+
+
+def point_columns(x: np.ndarray, y: np.ndarray, sensor: Sensor) -> np.ndarray:
+    """Column of each point, ``(N,)`` int64 in ``[0, W)``, from its ``x, y`` (metres)."""
+    w = sensor.width
+    if sensor.azimuth == "tulip":
+        h = np.degrees(np.arctan2(x, y))
+        col = (-np.trunc((h - 90.0) / (360.0 / w))).astype(np.int64) + w // 2
+        col[col >= w] -= w
+        col[col < 0] += w  # only reachable for odd widths
+        return col
+    yaw = -np.arctan2(y, x)
+    col = np.floor(0.5 * (yaw / np.pi + 1.0) * w).astype(np.int64)
+    return np.clip(col, 0, w - 1)
+
+
+def column_azimuths(sensor: Sensor) -> np.ndarray:
+    """Azimuth of each column as ``atan2(y, x)`` in radians, ``(W,)`` float64 (inverse of :func:`point_columns`)."""
+    col = np.arange(sensor.width, dtype=np.float64)
+    if sensor.azimuth == "tulip":
+        h = np.radians(-(col + 1 - sensor.width // 2) * 360.0 / sensor.width + 90.0)  # h = atan2(x, y)
+        return np.pi / 2 - h
+    yaw = ((col + 0.5) / sensor.width * 2.0 - 1.0) * np.pi
+    return -yaw
+
+
+def point_rows(points: np.ndarray, sensor: Sensor) -> np.ndarray:
+    """Row of each point, ``(N,)`` int64, -1 for points outside the vertical FOV."""
+    xyz = np.asarray(points[:, :3], dtype=np.float64)
+    dist = np.hypot(xyz[:, 0], xyz[:, 1])
+    elev = np.degrees(np.arctan2(xyz[:, 2], dist))
+    h = sensor.beams
+    if sensor.vertical == "bins":
+        fov = sensor.fov_up_deg - sensor.fov_down_deg
+        top = np.floor((1.0 - (elev - sensor.fov_down_deg) / fov) * h).astype(np.int64)
+        top = np.clip(top, 0, h - 1)  # RangeNet++ clamps points outside the FOV onto the edge rows
+        return top if sensor.row0 == "top" else h - 1 - top
+    if not sensor.is_table:
+        step = (sensor.fov_up_deg - sensor.fov_down_deg) / (h - 1)
+        bottom = np.round((elev - sensor.fov_down_deg) / step).astype(np.int64)
+    else:
+        bottom = _nearest_beam(elev, np.sort(np.asarray(sensor.elevations_deg)))
+        if sensor.beam_heights_m is not None:
+            bottom = _refine_with_heights(xyz[:, 2], dist, bottom, sensor)
+    bottom[(bottom < 0) | (bottom >= h)] = -1
+    if sensor.row0 == "top":
+        bottom = np.where(bottom >= 0, h - 1 - bottom, -1)
+    return bottom
+
+
+def _nearest_beam(elev: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """Index into the ascending ``table`` of the nearest elevation; -1 beyond half a gap past either end."""
+    mids = 0.5 * (table[1:] + table[:-1])
+    idx = np.searchsorted(mids, elev)
+    lo_gap = table[1] - table[0] if len(table) > 1 else 1.0
+    hi_gap = table[-1] - table[-2] if len(table) > 1 else 1.0
+    idx[(elev < table[0] - lo_gap / 2) | (elev > table[-1] + hi_gap / 2)] = -1
+    return idx
+
+
+def _refine_with_heights(z: np.ndarray, dist: np.ndarray, guess: np.ndarray, sensor: Sensor,
+                         iterations: int = 2) -> np.ndarray:
+    """Re-pick each point's beam with the emitter height of its current beam subtracted from ``z``.
+
+    Heights change by millimetres between neighbouring beams (and ~8 cm between the HDL-64E's two blocks), so
+    two fixed-point iterations from the height-free guess settle every point.
+    """
+    order = np.argsort(np.asarray(sensor.elevations_deg))
+    table = np.asarray(sensor.elevations_deg)[order]
+    heights = np.asarray(sensor.beam_heights_m)[order]
+    rows = guess
+    for _ in range(iterations):
+        h = np.where(rows >= 0, heights[np.maximum(rows, 0)], 0.0)
+        rows = _nearest_beam(np.degrees(np.arctan2(z - h, dist)), table)
+    return rows
+
+
+def project(points: np.ndarray, sensor: Sensor, *, order: Literal["last", "closest"] = "last",
+            intensity: bool = False, rows: np.ndarray | None = None) -> RangeImage:
+    """Project a point cloud to a range image.
+
+    Args:
+        points: ``(N, >=3)`` x, y, z metres (+ intensity in column 3 if ``intensity``).
+        sensor: the target layout.
+        order: which point keeps a pixel hit by several: ``"last"`` (the last in file order; TULIP/FLASH) or
+            ``"closest"`` (RangeNet++).
+        intensity: also return the winning points' intensity image.
+        rows: optional ``(N,)`` int row per point (e.g. :func:`rows_from_rings`), -1 to drop; by default rows come
+            from each point's elevation (:func:`point_rows`).
+
+    Points farther than ``sensor.max_range`` get range 0: with ``order="last"`` they are still written and so can
+    blank a pixel exactly as TULIP's code does; with ``"closest"`` they are dropped. Points nearer than
+    ``sensor.min_range``, non-finite points and points outside the vertical FOV are dropped.
+
+    Returns:
+        :class:`RangeImage` with ``(H, W)`` range (float32 metres), index (int64, -1 empty) and optional intensity.
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < (4 if intensity else 3):
+        raise ValueError(f"points must be (N, {'>=4' if intensity else '>=3'}), got shape {points.shape}")
+    xyz = points[:, :3].astype(np.float64)
+    rows = point_rows(xyz, sensor) if rows is None else np.asarray(rows, dtype=np.int64)
+    if rows.shape != (len(xyz),):
+        raise ValueError(f"rows must have shape ({len(xyz)},), got {rows.shape}")
+    cols = point_columns(xyz[:, 0], xyz[:, 1], sensor)
+    heights = sensor.row_heights_m()
+    z_rel = xyz[:, 2] - (heights[np.maximum(rows, 0)] if sensor.beam_heights_m is not None else 0.0)
+    rng = np.sqrt(xyz[:, 0] ** 2 + xyz[:, 1] ** 2 + z_rel ** 2)
+    far = rng > sensor.max_range
+    keep = (rows >= 0) & np.isfinite(rng) & (rng > sensor.min_range)
+    if order == "closest":
+        keep &= ~far
+    elif order != "last":
+        raise ValueError(f"order must be 'last' or 'closest', got {order!r}")
+    rng[far] = 0.0
+    idx = np.flatnonzero(keep)
+    if order == "closest":
+        idx = idx[np.argsort(-rng[idx], kind="stable")]  # farthest first, so the closest is written last
+    pix = rows[idx] * sensor.width + cols[idx]
+    winner = np.full(sensor.beams * sensor.width, -1, dtype=np.int64)
+    np.maximum.at(winner, pix, np.arange(len(idx)))  # position of the last write to each pixel
+    filled = winner >= 0
+    winner[filled] = idx[winner[filled]]
+    image = np.zeros(sensor.beams * sensor.width, dtype=np.float32)
+    image[filled] = rng[winner[filled]]
+    winner[image == 0] = -1
+    shape = (sensor.beams, sensor.width)
+    inten = None
+    if intensity:
+        inten = np.zeros(sensor.beams * sensor.width, dtype=np.float32)
+        hit = winner >= 0
+        inten[hit] = points[winner[hit], 3]
+        inten = inten.reshape(shape)
+    return RangeImage(image.reshape(shape), winner.reshape(shape), inten)
+
+
+def pixel_directions(sensor: Sensor) -> np.ndarray:
+    """Unit ray direction of every pixel, ``(H, W, 3)`` float64, so that ``point = range * dir`` (+ beam height)."""
+    if "dirs" not in sensor._cache:
+        elev = np.radians(sensor.row_elevations_deg())[:, None]
+        az = column_azimuths(sensor)[None, :]
+        sensor._cache["dirs"] = np.stack(
+            [np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev) * np.ones_like(az)], axis=-1
+        )
+    return sensor._cache["dirs"]
+
+
+def unproject(range_image: Array, sensor: Sensor, *, keep_empty: bool = False) -> Array:
+    """Range image ``(H, W)`` metres -> points ``(N, 3)`` (float32 for numpy; the input's dtype for torch).
+
+    Works on numpy arrays and torch tensors (on any device). ``keep_empty=False`` returns only pixels with range
+    > 0, in row-major order; ``keep_empty=True`` returns all ``H*W`` pixels, empty ones at the origin (TULIP's
+    evaluation does this).
+    """
+    if tuple(range_image.shape) != (sensor.beams, sensor.width):
+        raise ValueError(f"range image shape {tuple(range_image.shape)} does not match sensor {sensor.name!r} "
+                         f"({sensor.beams}, {sensor.width})")
+    dirs = pixel_directions(sensor)
+    offset = np.zeros_like(dirs)
+    offset[..., 2] = sensor.row_heights_m()[:, None]
+    if isinstance(range_image, torch.Tensor):
+        dirs_t = torch.as_tensor(dirs, dtype=range_image.dtype, device=range_image.device)
+        off_t = torch.as_tensor(offset, dtype=range_image.dtype, device=range_image.device)
+        pts = range_image[..., None] * dirs_t + off_t * (range_image[..., None] > 0)
+        return pts.reshape(-1, 3) if keep_empty else pts[range_image > 0]
+    r = np.asarray(range_image, dtype=np.float64)
+    pts = (r[..., None] * dirs + offset * (r[..., None] > 0)).astype(np.float32)
+    return pts.reshape(-1, 3) if keep_empty else pts[r > 0]
+
+
+def downsample(image: Array, factor: int = 4, offset: int = 0) -> Array:
+    """Keep rows ``offset::factor`` of ``(..., H, W)`` (beam down-sampling; TULIP uses rows 0, 4, ..., 60)."""
+    if factor < 1 or not 0 <= offset < factor:
+        raise ValueError(f"need factor >= 1 and 0 <= offset < factor, got factor={factor}, offset={offset}")
+    if image.shape[-2] % factor:
+        raise ValueError(f"image height {image.shape[-2]} is not divisible by factor {factor}")
+    return image[..., offset::factor, :]
+
+
+def to_network(range_m: Array, scale: float = NETWORK_SCALE) -> Array:
+    """Metres -> network space ``log1p(r / scale)`` (numpy or torch)."""
+    if isinstance(range_m, torch.Tensor):
+        return torch.log1p(range_m / scale)
+    return np.log1p(np.asarray(range_m, dtype=np.float32) / np.float32(scale))
+
+
+def from_network(y: Array, scale: float = NETWORK_SCALE) -> Array:
+    """Network space -> metres ``scale * expm1(y)`` (numpy or torch)."""
+    if isinstance(y, torch.Tensor):
+        return scale * torch.expm1(y)
+    return np.float32(scale) * np.expm1(np.asarray(y, dtype=np.float32))
+
+
+def clip_range(range_m: Array, min_range: float = 2.0, max_range: float = 80.0) -> Array:
+    """Set pixels outside ``[min_range, max_range]`` metres to 0 (empty); FLASH/TULIP keep 2-80 m."""
+    bad = (range_m < min_range) | (range_m > max_range)
+    if isinstance(range_m, torch.Tensor):
+        return torch.where(bad, torch.zeros_like(range_m), range_m)
+    return np.where(bad, np.zeros_like(range_m), range_m)
+
+
+def rings_from_scan_order(points: np.ndarray) -> np.ndarray:
+    """Laser ring of each point from the sensor's native point order, ``(N,)`` int64.
+
+    KITTI velodyne files store the scan laser by laser, top laser first, each ring sweeping azimuth upwards from
+    about 0; a new ring starts wherever ``atan2(y, x)`` crosses 0 from below (SPEC 2.3). This needs no angle
+    model, but only holds for files that were not re-ordered or filtered.
+    """
+    az = np.arctan2(points[:, 1], points[:, 0])
+    return np.concatenate([[0], np.cumsum((az[:-1] < 0) & (az[1:] >= 0))]).astype(np.int64)
+
+
+def rows_from_rings(rings: np.ndarray, sensor: Sensor) -> np.ndarray:
+    """Image rows for ring ids counted top laser first (ring 0 = highest beam), in ``sensor.row0`` order.
+
+    Raises ``ValueError`` when the number of rings differs from ``sensor.beams`` (file re-ordered or filtered).
+    """
+    n = int(rings.max()) + 1 if len(rings) else 0
+    if n != sensor.beams or rings.min() < 0:
+        raise ValueError(f"found {n} rings in the point order but sensor {sensor.name!r} has {sensor.beams} beams; "
+                         "the file is not in native laser order, use angle-based rows instead")
+    return rings if sensor.row0 == "top" else sensor.beams - 1 - rings
