@@ -1,0 +1,124 @@
+"""Datasets: layouts, the pair Dataset, prepare (resumable, skips corrupt files) and split by drive."""
+import json
+import numpy as np
+import pytest
+import torch
+
+from flashsr.cli import main
+from flashsr.data import Augment, RangePairDataset, check_disjoint, find_scans, group_of, read_split, split_dataset
+from flashsr.data.prepare import prepare
+from flashsr.data.split import split_groups
+from flashsr.projection import from_network, project
+from flashsr.sensors import get_sensor
+
+S = get_sensor("kitti-tulip")
+
+
+def _cloud(seed, n=3000):
+    rng = np.random.default_rng(seed)
+    az, el = rng.uniform(-np.pi, np.pi, n), np.radians(rng.uniform(-24, 2, n))
+    r = rng.uniform(3, 60, n)
+    return np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el),
+                     rng.random(n)], 1).astype(np.float32)
+
+
+@pytest.fixture
+def kitti_tree(tmp_path):
+    """A KITTI raw tree (2 drives) and an odometry tree (2 sequences), 3 frames each."""
+    root = tmp_path / "kitti"
+    for d in ("2011_09_26_drive_0001_sync", "2011_09_26_drive_0002_sync"):
+        for i in range(3):
+            f = root / "raw" / "2011_09_26" / d / "velodyne_points" / "data" / f"{i:010d}.bin"
+            f.parent.mkdir(parents=True, exist_ok=True)
+            _cloud(hash((d, i)) % 2**32).tofile(f)
+    for s in ("00", "01"):
+        for i in range(3):
+            f = root / "odo" / "sequences" / s / "velodyne" / f"{i:06d}.bin"
+            f.parent.mkdir(parents=True, exist_ok=True)
+            _cloud(hash((s, i)) % 2**32).tofile(f)
+    return root
+
+
+def test_layouts(kitti_tree):
+    scans = find_scans(kitti_tree)
+    assert len(scans) == 12 and scans == sorted(scans)
+    groups = {group_of(s) for s in scans}
+    assert groups == {"2011_09_26_drive_0001_sync", "2011_09_26_drive_0002_sync", "seq00", "seq01"}
+
+
+def test_dataset_pairs_are_rows_of_the_target(kitti_tree):
+    ds = RangePairDataset(find_scans(kitti_tree)[:2], S)
+    low, high = ds[0]
+    assert low.shape == (1, 16, 1024) and high.shape == (1, 64, 1024) and low.dtype == torch.float32
+    assert torch.equal(low, high[:, 0::4])
+    np.testing.assert_allclose(from_network(high[0]).numpy(), project(np.fromfile(ds.files[0], np.float32)
+                                                                     .reshape(-1, 4), S).range, rtol=1e-5, atol=1e-4)
+
+
+def test_dataset_augmentation_is_seeded_and_crops(kitti_tree):
+    files = find_scans(kitti_tree)[:3]
+    a = RangePairDataset(files, S, augment=Augment(crop_width=256), seed=3)
+    b = RangePairDataset(files, S, augment=Augment(crop_width=256), seed=3)
+    assert a[1][1].shape == (1, 64, 256)
+    assert torch.equal(a[1][1], b[1][1])
+    a.set_epoch(1)
+    assert not torch.equal(a[1][1], b[1][1])
+    win = RangePairDataset(files, S, range_window=(2.0, 30.0))
+    r = from_network(win[0][1])
+    assert float(r.max()) <= 30.0 + 1e-3 and float(r[r > 0].min()) >= 2.0 - 1e-3
+
+
+def test_prepare_is_resumable_and_skips_corrupt(kitti_tree, tmp_path):
+    bad = kitti_tree / "odo" / "sequences" / "01" / "velodyne" / "000009.bin"
+    bad.write_bytes(b"\x00" * 10)
+    out = tmp_path / "prepared"
+    rep = prepare(kitti_tree, out, S, progress=False)
+    assert len(rep.written) == 12 and list(rep.failed) == [str(bad)]
+    assert "not a multiple" in rep.failed[str(bad)]
+    again = prepare(kitti_tree, out, S, progress=False)
+    assert len(again.written) == 0 and len(again.skipped_existing) == 12
+    img = np.load(out / "seq00" / "000000.npy")
+    assert img.shape == (64, 1024) and img.dtype == np.float32
+    # a prepared folder is a dataset too, with the same groups
+    assert {group_of(p) for p in find_scans(out)} == {group_of(p) for p in find_scans(kitti_tree)}
+    ds = RangePairDataset(sorted((out / "seq00").glob("*.npy")), S)
+    assert ds[0][1].shape == (1, 64, 1024)
+    with pytest.raises(ValueError, match="another sensor"):
+        prepare(kitti_tree, out, get_sensor("hdl64e-kitti"), progress=False)
+    rep_json = json.loads((out / "prepare_report.json").read_text())
+    assert list(rep_json["failed"]) == [str(bad)] and rep_json["skipped_existing"] == 12  # reported anew
+
+
+def test_prepare_cli_exit_code(kitti_tree, tmp_path):
+    (kitti_tree / "odo" / "sequences" / "00" / "velodyne" / "bad.bin").write_bytes(b"")
+    assert main(["prepare", str(kitti_tree), "--out", str(tmp_path / "p")]) == 1
+    assert len(find_scans(tmp_path / "p")) == 12
+
+
+def test_split_by_drive_seeded_and_disjoint(kitti_tree, tmp_path):
+    g1 = split_dataset(kitti_tree, tmp_path / "s1", seed=1, fractions=(0.5, 0.25, 0.25))
+    g2 = split_dataset(kitti_tree, tmp_path / "s2", seed=1, fractions=(0.5, 0.25, 0.25))
+    assert g1 == g2
+    assert sorted(sum(g1.values(), [])) == sorted({group_of(p) for p in find_scans(kitti_tree)})
+    lists = {k: read_split(tmp_path / "s1" / f"{k}.txt") for k in ("train", "val", "test")}
+    check_disjoint(lists)
+    assert all(p.is_file() for v in lists.values() for p in v)
+    assert sum(len(v) for v in lists.values()) == 12
+    others = {tuple(split_groups(list(map(str, range(10))), (0.8, 0.1, 0.1), s)["val"]) for s in range(10)}
+    assert len(others) > 1  # the seed matters
+
+
+def test_split_refuses_overlap_and_too_few_groups(kitti_tree):
+    scans = find_scans(kitti_tree)
+    with pytest.raises(ValueError, match="share drive/sequence"):
+        check_disjoint({"train": scans[:2], "val": scans[1:2]})
+    with pytest.raises(ValueError, match="at least one group per split"):
+        split_groups(["a", "b"], (0.8, 0.1, 0.1), 0)
+    with pytest.raises(ValueError, match="fractions"):
+        split_groups(["a", "b", "c"], (0.8, 0.3, 0.1), 0)
+
+
+def test_split_cli(kitti_tree, tmp_path, capsys):
+    assert main(["split", str(kitti_tree), "--out", str(tmp_path / "s"), "--seed", "4",
+                 "--fractions", "0.5", "0.25", "0.25"]) == 0
+    assert "train: 2 group(s)" in capsys.readouterr().out
