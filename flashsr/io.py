@@ -301,6 +301,9 @@ def atomic_write(path: "str | Path", *, overwrite: bool = False) -> Iterator:
         raise FileExistsError(f"{path}: exists; refusing to overwrite")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the permissions open() would
     try:
         with os.fdopen(fd, "wb") as f:
             yield f

@@ -160,3 +160,13 @@ def test_bin_writer_pads_and_trims_to_four_columns(tmp_path):
 def test_output_name():
     assert output_name("a/n008__LIDAR_TOP__1.pcd.bin", ".ply") == "n008__LIDAR_TOP__1.ply"
     assert output_name("000001.bin", ".pcd") == "000001.pcd"
+
+
+def test_written_files_get_normal_permissions(tmp_path):
+    import os
+    umask = os.umask(0o022)
+    try:
+        out = write_scan(tmp_path / "p.bin", np.ones((2, 4), np.float32))
+    finally:
+        os.umask(umask)
+    assert oct(out.stat().st_mode & 0o777) == oct(0o644)
