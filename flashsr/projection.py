@@ -76,9 +76,10 @@ def point_rows(points: np.ndarray, sensor: Sensor) -> np.ndarray:
         step = (sensor.fov_up_deg - sensor.fov_down_deg) / (h - 1)
         bottom = np.round((elev - sensor.fov_down_deg) / step).astype(np.int64)
     else:
-        bottom = _nearest_beam(elev, np.sort(np.asarray(sensor.elevations_deg)))
+        table = np.sort(np.asarray(sensor.elevations_deg))
         if sensor.beam_heights_m is not None:
-            bottom = _refine_with_heights(xyz[:, 2], dist, bottom, sensor)
+            elev = _elevation_from_emitters(xyz[:, 2], dist, elev, table, sensor)
+        bottom = _nearest_beam(elev, table)
     bottom[(bottom < 0) | (bottom >= h)] = -1
     if sensor.row0 == "top":
         bottom = np.where(bottom >= 0, h - 1 - bottom, -1)
@@ -95,21 +96,21 @@ def _nearest_beam(elev: np.ndarray, table: np.ndarray) -> np.ndarray:
     return idx
 
 
-def _refine_with_heights(z: np.ndarray, dist: np.ndarray, guess: np.ndarray, sensor: Sensor,
-                         iterations: int = 2) -> np.ndarray:
-    """Re-pick each point's beam with the emitter height of its current beam subtracted from ``z``.
+def _elevation_from_emitters(z: np.ndarray, dist: np.ndarray, elev: np.ndarray, table: np.ndarray,
+                             sensor: Sensor, iterations: int = 2) -> np.ndarray:
+    """Elevation of each point seen from the emitter of its nearest beam, degrees ``(N,)``.
 
     Heights change by millimetres between neighbouring beams (and ~8 cm between the HDL-64E's two blocks), so
-    two fixed-point iterations from the height-free guess settle every point.
+    two fixed-point iterations from the height-free elevation settle every point. Points beyond the table's ends
+    start from the edge beam, so close returns of the top lasers (seen from the origin they appear well above the
+    top beam) are not lost.
     """
-    order = np.argsort(np.asarray(sensor.elevations_deg))
-    table = np.asarray(sensor.elevations_deg)[order]
-    heights = np.asarray(sensor.beam_heights_m)[order]
-    rows = guess
+    heights = np.asarray(sensor.beam_heights_m)[np.argsort(np.asarray(sensor.elevations_deg))]
+    mids = 0.5 * (table[1:] + table[:-1])
+    seen = elev
     for _ in range(iterations):
-        h = np.where(rows >= 0, heights[np.maximum(rows, 0)], 0.0)
-        rows = _nearest_beam(np.degrees(np.arctan2(z - h, dist)), table)
-    return rows
+        seen = np.degrees(np.arctan2(z - heights[np.searchsorted(mids, seen)], dist))
+    return seen
 
 
 def project(points: np.ndarray, sensor: Sensor, *, order: Literal["last", "closest"] = "last",

@@ -100,13 +100,13 @@ def _row_stats(points, sensor):
 
 @pytest.mark.real
 def test_beam_table_has_far_fewer_empty_and_shared_rows(real_data):
-    """Measured on the real KITTI scans: uniform 3 empty rows and ~45 rows fed by two lasers; the table 1 and 0."""
+    """Measured on the real KITTI scans: uniform 3 empty rows and ~45 rows fed by two lasers; the table 0 and 0."""
     for name in ("kitti_raw_seqA_0000000000.bin", "kitti_object_training_000000.bin"):
         pts = np.fromfile(real_data / "kitti-hdl64" / name, dtype=np.float32).reshape(-1, 4)
         empty_u, shared_u = _row_stats(pts, TULIP)
         empty_t, shared_t = _row_stats(pts, get_sensor("hdl64e-kitti"))
         assert empty_u >= 3 and shared_u >= 30
-        assert empty_t < empty_u and shared_t <= 2
+        assert empty_t == 0 and shared_t == 0
 
 
 @pytest.mark.real
@@ -117,7 +117,8 @@ def test_rings_from_native_order_give_64_lasers(kitti_scan):
     img = project(kitti_scan, s, rows=rows)
     assert ((img.range > 0).mean(axis=1) > 0.3).all()  # every laser's row is populated
     agree = (point_rows(kitti_scan, s) == rows).mean()
-    assert agree > 0.9  # the angle model with emitter heights agrees with the physical lasers
+    assert agree > 0.9999  # the angle model with emitter heights puts points on their physical laser's row
+    assert (point_rows(kitti_scan, s) >= 0).all()  # close returns of the top lasers are not lost
     with pytest.raises(ValueError, match="rings"):
         rows_from_rings(rings[: len(rings) // 2], s)
 
