@@ -1,0 +1,30 @@
+"""``flashsr train --config configs/NAME.yaml [key=value ...] [--resume]`` (also under ``torchrun``)."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from flashsr.train.config import ConfigError, load_config
+from flashsr.train.loop import TrainingError, train
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", required=True, help="YAML config (see configs/)")
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="dotted overrides parsed as YAML, e.g. train.epochs=3 data.root=/data/kitti")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in train.out_dir from its last checkpoint (same config)")
+    p.epilog = "Multi-GPU: torchrun --nproc_per_node=N -m flashsr.cli train --config ... (data.batch_size is per GPU)."
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        summary = train(load_config(args.config, args.overrides), resume=args.resume)
+    except (ConfigError, TrainingError) as e:
+        print(f"flashsr train: error: {e}", file=sys.stderr)
+        return 2 if isinstance(e, ConfigError) else 1
+    best = summary["best_mae"]
+    print(f"done: {summary['epoch']} epochs, {summary['step']} steps, best val MAE "
+          f"{best:.4f} m, weights in {summary['out_dir']}" if best < float("inf") else
+          f"done: {summary['epoch']} epochs, {summary['step']} steps (no validation), weights in {summary['out_dir']}")
+    return 0

@@ -1,0 +1,414 @@
+"""The training loop (nanoGPT style): one function that runs alone or under ``torchrun`` (DDP).
+
+Outputs in ``train.out_dir`` (rank 0 only): ``config.yaml`` (the resolved config), ``split/`` (the drive split,
+when ``data.root`` was given), ``metrics.jsonl`` (one JSON object per log step and per validation),
+``last.safetensors`` + ``last.state.pt`` (after every epoch), ``best.safetensors`` (lowest validation MAE),
+``epoch_NNNN.safetensors`` (the newest ``train.keep_last_n``) and ``tb/`` (TensorBoard, when installed).
+
+Exact resume: the data order is a seeded permutation per epoch (``DistributedSampler(seed, epoch)``), the
+augmentation of frame ``i`` in epoch ``e`` is seeded by ``(seed, e, i)``, the schedule is a function of the step,
+and the RNG states are saved with the optimiser after every epoch; ``--resume`` restarts from the last finished
+epoch and, on the CPU, reproduces the uninterrupted run bit for bit.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import shutil
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, DistributedSampler, Subset
+from tqdm import tqdm
+
+import flashsr
+from flashsr.data import Augment, RangePairDataset, read_split, split_dataset
+from flashsr.io import write_text_atomic
+from flashsr.metrics import UndefinedMetricWarning, aggregate, evaluate_frame
+from flashsr.models.registry import create_model
+from flashsr.projection import from_network
+from flashsr.sensors import Sensor, get_sensor
+from flashsr.train import checkpoint as ckpt
+from flashsr.train import distributed
+from flashsr.train.config import Config, DataConfig, SimulateConfig, config_to_dict, dump_config, load_config
+from flashsr.train.distributed import DistInfo
+from flashsr.train.schedule import learning_rate
+
+#: Keys that may differ between a run and its ``--resume`` (they do not change the numbers).
+RESUME_FREE_KEYS = {"train.device", "train.log_every", "train.tensorboard", "data.workers", "data.cache"}
+
+
+class TrainingError(RuntimeError):
+    """A run that cannot start, or had to stop; the message says why and what to do."""
+
+
+# --- set-up checks -------------------------------------------------------------------------------------------------
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        out |= _flat(v, f"{prefix}{k}.") if isinstance(v, dict) and k != "kwargs" else {prefix + k: v}
+    return out
+
+
+def check_out_dir(cfg: Config, resume: bool) -> Path:
+    """Create ``train.out_dir`` and prove it writable; refuse to overwrite a run, or to resume a different one."""
+    out = Path(cfg.train.out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test"
+        probe.write_bytes(b"ok")
+        probe.unlink()
+    except OSError as e:
+        raise TrainingError(f"output directory {out} is not writable ({e}); set train.out_dir") from None
+    has_run = (out / f"last{ckpt.WEIGHTS}").is_file()
+    if resume and not has_run:
+        raise TrainingError(f"--resume: {out} holds no last{ckpt.WEIGHTS} to resume from")
+    if has_run and not resume:
+        raise TrainingError(f"{out} already holds a run; pass --resume to continue it or set train.out_dir")
+    if resume:
+        saved = _flat(config_to_dict(load_config(out / "config.yaml")))
+        now = _flat(config_to_dict(cfg))
+        diff = [k for k in sorted((saved.keys() | now.keys()) - RESUME_FREE_KEYS) if saved.get(k) != now.get(k)]
+        if diff:
+            raise TrainingError(f"--resume: the config differs from {out}/config.yaml in "
+                                + ", ".join(f"{k} ({saved.get(k)!r} -> {now.get(k)!r})" for k in diff))
+    return out
+
+
+def checkpoint_bytes(model: nn.Module, keep_last_n: int) -> int:
+    """Bytes the run's checkpoints take: last weights + AdamW state (~3x weights), best, per-epoch copies."""
+    weights = sum(t.numel() * t.element_size() for t in model.state_dict().values())
+    return weights * (3 + 1 + keep_last_n)
+
+
+def check_free_space(out: Path, need: int) -> None:
+    """Fail before training unless ``out`` has at least ``2 * need`` bytes free."""
+    free = shutil.disk_usage(out).free
+    if free < 2 * need:
+        raise TrainingError(f"{out}: {free / 1e6:.1f} MB free, need at least {2 * need / 1e6:.1f} MB "
+                            "(twice this run's checkpoints); free space or set train.out_dir")
+
+
+# --- data ----------------------------------------------------------------------------------------------------------
+
+def simulate_data(sim: SimulateConfig, root: Path) -> None:
+    """Write the simulated data set ``root`` with ``flashsr simulate`` (no labels), into a hidden sibling folder that
+    is renamed into place when complete (an interrupted simulation resumes there on the next run)."""
+    from flashsr.simulate import cli as simulate_cli
+
+    parser = argparse.ArgumentParser()
+    simulate_cli.add_arguments(parser)
+    partial = root.with_name(f".{root.name}.partial")
+    print(f"simulating {sim.sequences} sequences x {sim.frames} frames of {sim.sensor} into {root}", flush=True)
+    if simulate_cli.run(parser.parse_args([
+            "--sensor", sim.sensor, "--sequences", str(sim.sequences), "--frames", str(sim.frames),
+            "--seed", str(sim.seed), "--out", str(partial), "--no-labels"])):
+        raise TrainingError(f"the simulator refused to write {partial} (message above): delete that folder")
+    try:
+        partial.rename(root)
+    except OSError:
+        if not root.is_dir():  # not another run that finished the same simulation first
+            raise
+
+
+def split_files(cfg: DataConfig, out: Path, info: DistInfo) -> tuple[list[Path], list[Path]]:
+    """Training and validation files: from the split lists, or a seeded drive split of ``root`` (rank 0 writes it).
+    With ``data.simulate``, rank 0 first simulates ``root`` if it is missing."""
+    if info.is_main and cfg.simulate is not None and not Path(cfg.root).exists():
+        simulate_data(cfg.simulate, Path(cfg.root))
+    distributed.barrier(info)
+    if cfg.train_list is not None:
+        return read_split(cfg.train_list, cfg.root), read_split(cfg.val_list, cfg.root)
+    if not Path(cfg.root).exists():
+        raise TrainingError(f"data.root {cfg.root} does not exist: set data.root=... to your data set folder")
+    if info.is_main:
+        try:
+            split_dataset(cfg.root, out / "split", seed=cfg.split_seed, fractions=cfg.split)
+        except ValueError as e:  # no scans, or too few drives for the split
+            raise TrainingError(f"data.root {cfg.root}: {e}") from None
+    distributed.barrier(info)
+    return read_split(out / "split" / "train.txt"), read_split(out / "split" / "val.txt")
+
+
+class CachedPairs(RangePairDataset):
+    """:class:`RangePairDataset` that keeps each frame's windowed range image after its first read (``data.cache``;
+    augmentation still runs per item and returns new arrays)."""
+
+    def __init__(self, *args: Any, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self._images: dict[int, np.ndarray] = {}
+
+    def range_image(self, i: int) -> np.ndarray:
+        if i not in self._images:
+            self._images[i] = super().range_image(i)
+        return self._images[i]
+
+
+def build_data(cfg: Config, out: Path, info: DistInfo) -> tuple[DataLoader, DataLoader, DistributedSampler]:
+    """``(train_loader, val_loader, train_sampler)``; validation frames are sharded over ranks, not augmented."""
+    d, sensor = cfg.data, get_sensor(cfg.data.sensor)
+    train_files, val_files = split_files(d, out, info)
+    val_files = val_files[: d.val_frames]
+    if len(val_files) < info.world:
+        raise TrainingError(f"{len(val_files)} validation frame(s) for {info.world} processes; need one each")
+    pairs = CachedPairs if d.cache else RangePairDataset
+    common = dict(sensor=sensor, factor=d.factor, range_window=d.range_window, seed=cfg.train.seed)
+    train_ds = pairs(train_files, augment=Augment(**dataclasses.asdict(d.augment)), **common)
+    val_ds = Subset(pairs(val_files, **common), range(info.rank, len(val_files), info.world))
+    sampler = DistributedSampler(train_ds, num_replicas=info.world, rank=info.rank, shuffle=True,
+                                 seed=cfg.train.seed, drop_last=True)
+    # Workers are not persistent: each epoch's workers get the dataset with the current epoch (set_epoch).
+    loader = dict(num_workers=d.workers, pin_memory=info.device.type == "cuda")
+    train = DataLoader(train_ds, batch_size=d.batch_size, sampler=sampler, drop_last=True, **loader)
+    if len(train) == 0:
+        raise TrainingError(f"{len(train_files)} training frame(s) make no batch of data.batch_size="
+                            f"{d.batch_size} on each of {info.world} process(es)")
+    return train, DataLoader(val_ds, batch_size=d.batch_size, **loader), sampler
+
+
+# --- model, optimiser, loss ----------------------------------------------------------------------------------------
+
+def param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
+    """AdamW groups: decay on weights with ndim >= 2, none on biases, norm weights, scalars and the names the
+    model lists in ``no_weight_decay()`` (timm convention, e.g. relative-position tables)."""
+    skip = set(model.no_weight_decay()) if hasattr(model, "no_weight_decay") else set()
+    decay, plain = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (plain if p.ndim < 2 or name in skip else decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": plain, "weight_decay": 0.0}]
+
+
+def loss_fn(pred: torch.Tensor, target: torch.Tensor, kind: str, mask_empty: bool) -> torch.Tensor:
+    """L1 between network-space images ``(B, 1, H, W)``: on ``log1p(r/80)`` (``l1_log``) or in metres (``l1_m``);
+    with ``mask_empty`` only over pixels where the target has a return."""
+    if kind == "l1_m":
+        pred, target = from_network(pred), from_network(target)
+    err = (pred - target).abs()
+    if not mask_empty:
+        return err.mean()
+    mask = target > 0
+    return (err * mask).sum() / mask.sum().clamp(min=1)
+
+
+@torch.no_grad()
+def validate(model: nn.Module, loader: DataLoader, sensor: Sensor, factor: int, info: DistInfo,
+             autocast: contextlib.AbstractContextManager) -> dict[str, float]:
+    """Mean per-frame metrics (:func:`flashsr.metrics.evaluate_frame`, TULIP protocol) over all ranks' frames."""
+    model.eval()
+    frames = []
+    for low, high in loader:
+        with autocast:
+            pred = model(low.to(info.device, non_blocking=True))
+        with warnings.catch_warnings():  # NaN (e.g. an empty range bin) is expected; aggregate() skips it
+            warnings.simplefilter("ignore", UndefinedMetricWarning)
+            for p, g in zip(from_network(pred.float()).cpu(), from_network(high)):
+                frames.append(evaluate_frame(p[0], g[0], sensor, "tulip", factor))
+    model.train()
+    return aggregate(f for rank_frames in distributed.all_gather_objects(frames, info) for f in rank_frames)["mean"]
+
+
+# --- logging -------------------------------------------------------------------------------------------------------
+
+class MetricsLog:
+    """``metrics.jsonl`` (one JSON object per line) plus TensorBoard scalars when the package is installed."""
+
+    def __init__(self, out: Path, tensorboard: bool, keep_until_step: int | None):
+        self.path = out / "metrics.jsonl"
+        if keep_until_step is not None and self.path.exists():  # resume: drop what the killed run logged later
+            lines = [ln for ln in self.path.read_text().splitlines() if json.loads(ln)["step"] <= keep_until_step]
+            write_text_atomic(self.path, "".join(ln + "\n" for ln in lines))
+        self.file = self.path.open("w" if keep_until_step is None else "a")
+        self.tb = None
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+                self.tb = SummaryWriter(str(out / "tb"))
+            except ImportError:
+                pass
+
+    def write(self, record: dict[str, Any]) -> None:
+        self.file.write(json.dumps(record) + "\n")
+        self.file.flush()
+        if self.tb is not None:
+            for k, v in record.items():
+                if k not in ("step", "epoch") and isinstance(v, float):
+                    self.tb.add_scalar(k, v, record["step"])
+
+    def close(self) -> None:
+        self.file.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+def save_epoch(out: Path, model: nn.Module, meta: dict[str, Any], state: dict[str, Any], improved: bool,
+               keep_last_n: int) -> None:
+    """Write ``last`` (weights + training state), ``best`` when ``improved``, and the pruned per-epoch weights."""
+    ckpt.save_weights(out / f"last{ckpt.WEIGHTS}", model, meta)
+    ckpt.save_state(out / f"last{ckpt.STATE}", state)
+    if improved:
+        ckpt.save_weights(out / f"best{ckpt.WEIGHTS}", model, meta)
+    if keep_last_n:
+        ckpt.save_weights(out / f"epoch_{meta['epoch']:04d}{ckpt.WEIGHTS}", model, meta)
+        ckpt.prune_epochs(out, keep_last_n)
+
+
+def _test_halt(spec: str | None, step: int) -> None:
+    """Test hook for the resume test: with ``FLASHSR_TEST_HALT_AT=STEP:FILE``, after ``STEP`` touch ``FILE`` and
+    wait to be killed."""
+    if spec and int(spec.split(":", 1)[0]) == step:
+        Path(spec.split(":", 1)[1]).touch()
+        time.sleep(3600)
+
+
+# --- the loop ------------------------------------------------------------------------------------------------------
+
+def train(cfg: Config, resume: bool = False) -> dict[str, Any]:
+    """Train ``cfg``'s model; returns ``{"out_dir", "epoch", "step", "best_mae", "last_val"}``.
+
+    Raises :class:`TrainingError` for a run that cannot start (unwritable or full output directory, existing run,
+    no batches) or that diverged (non-finite loss; the last good checkpoint is kept).
+    """
+    info = distributed.setup(cfg.train.device)
+    try:
+        return _train(cfg, resume, info)
+    finally:
+        distributed.cleanup()
+
+
+def _train(cfg: Config, resume: bool, info: DistInfo) -> dict[str, Any]:
+    t, main, dev = cfg.train, info.is_main, info.device
+    out = check_out_dir(cfg, resume) if main else Path(t.out_dir)
+    torch.manual_seed(t.seed)
+    try:
+        model = create_model(cfg.model.name, **cfg.model.kwargs)
+    except (KeyError, TypeError, ValueError) as e:
+        reason = e.args[0] if isinstance(e, KeyError) else e
+        raise TrainingError(f"model {cfg.model.name!r} with kwargs {cfg.model.kwargs}: {reason}") from None
+    if not getattr(model, "learned", True) or not any(p.requires_grad for p in model.parameters()):
+        raise TrainingError(f"model {cfg.model.name!r} has no parameters to train")
+    if main:
+        check_free_space(out, checkpoint_bytes(model, t.keep_last_n))
+        write_text_atomic(out / "config.yaml", dump_config(cfg))
+    train_loader, val_loader, sampler = build_data(cfg, out, info)
+    sensor, steps_per_epoch = get_sensor(cfg.data.sensor), len(train_loader)
+    raw = model.to(dev)
+    opt = torch.optim.AdamW(param_groups(raw, cfg.optim.weight_decay), lr=cfg.optim.lr, betas=cfg.optim.betas,
+                            eps=cfg.optim.eps)
+    amp = t.amp if dev.type == "cuda" else "none"
+    if amp != t.amp and main:
+        warnings.warn(f"train.amp={t.amp!r} needs CUDA; training in float32 on {dev}")
+    autocast = torch.autocast(dev.type, dtype=torch.bfloat16 if amp == "bf16" else torch.float16,
+                              enabled=amp != "none")
+    scaler = torch.amp.GradScaler(dev.type, enabled=amp == "fp16")
+    if t.compile:
+        model = torch.compile(model)
+    if info.world > 1:
+        model = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
+
+    start_epoch, step, best, elapsed, last_val = 0, 0, math.inf, 0.0, {}
+    torch.manual_seed(t.seed + info.rank)
+    if resume:
+        raw.load_state_dict(ckpt.strip_prefixes(load_file(str(out / f"last{ckpt.WEIGHTS}"))))
+        state = ckpt.load_state(out / f"last{ckpt.STATE}")
+        opt.load_state_dict(state["optimizer"])
+        scaler.load_state_dict(state["scaler"])
+        ckpt.set_rng_state(state["rng"][info.rank % len(state["rng"])])
+        start_epoch, step, best, elapsed = state["epoch"], state["step"], state["best_mae"], state["elapsed"]
+    max_steps = min(t.max_steps or math.inf, t.epochs * steps_per_epoch)
+    log = MetricsLog(out, t.tensorboard, step if resume else None) if main else None
+    if main:
+        n_params = sum(p.numel() for p in raw.parameters())
+        print(f"train {cfg.model.name} ({n_params:,} parameters) on {dev} x{info.world}: "
+              f"{len(train_loader.dataset)} train / {len(val_loader.dataset.dataset)} val frames, "
+              f"{steps_per_epoch} steps per epoch, epochs {start_epoch + 1}-{t.epochs}, out {out}", flush=True)
+
+    if t.val_baseline and not resume:
+        baseline = validate(create_model(t.val_baseline, upscale=cfg.data.factor), val_loader, sensor,
+                            cfg.data.factor, info, autocast)
+        if main:
+            log.write({"step": 0, "epoch": 0, "baseline": t.val_baseline,
+                       **{f"baseline_{k}": v for k, v in baseline.items()}})
+            print(f"baseline {t.val_baseline}: val MAE {baseline['mae']:.4f} m", flush=True)
+    halt = os.environ.get("FLASHSR_TEST_HALT_AT")
+    t0 = time.perf_counter() - elapsed
+    meta = {"model": cfg.model.name, "model_kwargs": cfg.model.kwargs, "sensor": sensor.to_dict(),
+            "factor": cfg.data.factor, "range_window": cfg.data.range_window, "flashsr_version": flashsr.__version__}
+    epochs_done = start_epoch
+    for epoch in range(start_epoch, t.epochs):
+        if step >= max_steps:
+            break
+        sampler.set_epoch(epoch)
+        train_loader.dataset.set_epoch(epoch)
+        running, count = torch.zeros((), device=dev), 0
+        bar = tqdm(train_loader, desc=f"epoch {epoch + 1}/{t.epochs}", disable=not main, leave=False,
+                   dynamic_ncols=True, mininterval=1.0)
+        for i, (low, high) in enumerate(bar):
+            lr = learning_rate(cfg.schedule, cfg.optim.lr, epoch + i / steps_per_epoch, t.epochs)
+            for group in opt.param_groups:
+                group["lr"] = lr
+            low, high = low.to(dev, non_blocking=True), high.to(dev, non_blocking=True)
+            with autocast:
+                pred = model(low)
+            if pred.shape != high.shape:
+                raise TrainingError(f"model {cfg.model.name!r} maps {tuple(low.shape)} to {tuple(pred.shape)}, "
+                                    f"targets are {tuple(high.shape)}: check data.factor against its upscale")
+            loss = loss_fn(pred.float(), high, t.loss, t.mask_empty)
+            if not torch.isfinite(loss):
+                kept = f"last good checkpoint: {out}/last{ckpt.WEIGHTS} (epoch {epoch})" if epoch else \
+                    "no checkpoint was written yet"
+                raise TrainingError(f"loss is {loss.item()} at step {step + 1} (epoch {epoch + 1}): training "
+                                    f"diverged and stopped; {kept}. Try a lower optim.lr or set train.grad_clip")
+            opt.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            if t.grad_clip is not None:
+                scaler.unscale_(opt)
+                nn.utils.clip_grad_norm_(raw.parameters(), t.grad_clip)
+            scaler.step(opt)
+            scaler.update()
+            step += 1
+            running, count = running + loss.detach(), count + 1
+            if step % t.log_every == 0 or step >= max_steps or i + 1 == steps_per_epoch:
+                mean_loss = distributed.all_sum(running, info).item() / (count * info.world)
+                running, count = torch.zeros((), device=dev), 0
+                bar.set_postfix(loss=f"{mean_loss:.4f}", lr=f"{lr:.2e}", refresh=False)
+                if main:
+                    log.write({"step": step, "epoch": epoch + (i + 1) / steps_per_epoch, "loss": mean_loss,
+                               "lr": lr, "time": time.perf_counter() - t0})
+            _test_halt(halt, step)
+            if step >= max_steps:
+                break
+        bar.close()
+
+        epochs_done, val = epoch + 1, {}
+        if t.val_every and (epochs_done % t.val_every == 0 or step >= max_steps):
+            distributed.sync_buffers(raw, info)
+            val = last_val = validate(raw, val_loader, sensor, cfg.data.factor, info, autocast)
+            if main:
+                log.write({"step": step, "epoch": epochs_done, **{f"val_{k}": v for k, v in val.items()},
+                           "time": time.perf_counter() - t0})
+                tqdm.write(f"epoch {epochs_done}: step {step}, val MAE {val['mae']:.4f} m")
+        improved = bool(val) and val["mae"] < best
+        best = val["mae"] if improved else best
+        rng = distributed.all_gather_objects(ckpt.rng_state(), info)  # each rank resumes its own streams
+        if main:
+            save_epoch(out, raw, meta | {"epoch": epochs_done, "step": step, "val_mae": val.get("mae")}, {
+                "optimizer": opt.state_dict(), "scaler": scaler.state_dict(), "rng": rng, "epoch": epochs_done,
+                "step": step, "best_mae": best, "elapsed": time.perf_counter() - t0}, improved, t.keep_last_n)
+    distributed.sync_buffers(raw, info)
+    distributed.write_rank_hash(raw, info)
+    if main:
+        log.close()
+    return {"out_dir": str(out), "epoch": epochs_done, "step": step, "best_mae": best, "last_val": last_val}

@@ -1,0 +1,176 @@
+"""The training loop in-process on a tiny data set: outputs, per-step lr, checks that fail before training, NaN."""
+import collections
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from safetensors.torch import load_file
+from torch import nn
+
+from flashsr.cli import main
+from flashsr.sensors import get_sensor
+from flashsr.train import loop
+from flashsr.train.checkpoint import load_model, read_meta
+from flashsr.train.config import config_from_dict, config_to_dict, load_config
+from flashsr.train.loop import TrainingError, loss_fn, param_groups, train
+from flashsr.train.schedule import learning_rate
+
+from conftest import TINY_SENSOR, tiny_config
+
+
+def records(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def finished_run(tiny_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "out"
+    cfg = config_from_dict(tiny_config(tiny_root, out, epochs=2, keep_last_n=1))
+    return cfg, train(cfg)
+
+
+def test_outputs(finished_run):
+    cfg, summary = finished_run
+    out = Path(cfg.train.out_dir)
+    assert summary["epoch"] == 2 and summary["step"] == 8  # 8 training frames (2 drives), batch 2
+    assert sorted(p.name for p in out.iterdir()) == [
+        "best.safetensors", "config.yaml", "epoch_0002.safetensors", "last.safetensors", "last.state.pt",
+        "metrics.jsonl", "split"]
+    assert load_config(out / "config.yaml") == cfg
+    assert sorted(p.name for p in (out / "split").iterdir()) == ["split.json", "test.txt", "train.txt", "val.txt"]
+    model, meta = load_model(out / "best.safetensors")
+    assert meta["model"] == "lidarsr_tiny" and meta["factor"] == 4 and meta["range_window"] == [2, 80]
+    assert meta["sensor"] == get_sensor(TINY_SENSOR).to_dict()
+    assert read_meta(out / "last.safetensors")["epoch"] == 2
+
+
+def test_metrics_log_has_per_step_lr_and_validation(finished_run):
+    cfg, summary = finished_run
+    logs = records(Path(cfg.train.out_dir))
+    steps = [r for r in logs if "loss" in r]
+    assert [r["step"] for r in steps] == list(range(1, 9))
+    for r in steps:  # the lr of step s is taken at fractional epoch (s - 1) / steps_per_epoch
+        assert r["lr"] == pytest.approx(learning_rate(cfg.schedule, cfg.optim.lr, (r["step"] - 1) / 4, 2))
+        assert math.isfinite(r["loss"]) and r["time"] > 0
+    vals = [r for r in logs if "val_mae" in r]
+    assert [(r["step"], r["epoch"]) for r in vals] == [(4, 1), (8, 2)]
+    assert {"val_cd", "val_iou", "val_f1"} <= set(vals[0])
+    assert summary["best_mae"] == min(r["val_mae"] for r in vals)
+    assert read_meta(Path(cfg.train.out_dir) / "best.safetensors")["val_mae"] == summary["best_mae"]
+
+
+def test_refuses_to_overwrite_or_resume_another_config(finished_run):
+    cfg, _ = finished_run
+    with pytest.raises(TrainingError, match="already holds a run; pass --resume"):
+        train(cfg)
+    other = config_from_dict(yaml.safe_load((Path(cfg.train.out_dir) / "config.yaml").read_text()), ["optim.lr=0.5"])
+    with pytest.raises(TrainingError, match=r"config differs .* optim.lr \(0.001 -> 0.5\)"):
+        train(other, resume=True)
+
+
+def test_resume_of_a_finished_run_does_nothing(finished_run):
+    cfg, summary = finished_run
+    same = config_from_dict(config_to_dict(cfg), ["train.log_every=5", "data.cache=true"])  # keys free to change
+    assert train(same, resume=True)["step"] == summary["step"]
+
+
+def test_unwritable_out_dir_fails_before_training(tiny_root, tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    cfg = config_from_dict(tiny_config(tiny_root, blocker / "run"))
+    with pytest.raises(TrainingError, match="is not writable"):
+        train(cfg)
+
+
+def test_full_disk_fails_before_training(tiny_root, tmp_path, monkeypatch):
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(loop.shutil, "disk_usage", lambda path: usage(10**9, 10**9 - 1000, 1000))
+    with pytest.raises(TrainingError, match=r"0\.0 MB free, need at least [\d.]+ MB \(twice"):
+        train(config_from_dict(tiny_config(tiny_root, tmp_path / "run")))
+    assert not (tmp_path / "run" / "metrics.jsonl").exists()
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny_root, tmp_path, monkeypatch):
+    calls = []
+
+    def poisoned(pred, target, kind, mask_empty):
+        calls.append(1)
+        loss = loss_fn(pred, target, kind, mask_empty)
+        return loss * math.nan if len(calls) == 6 else loss  # step 2 of epoch 2
+
+    monkeypatch.setattr(loop, "loss_fn", poisoned)
+    out = tmp_path / "run"
+    with pytest.raises(TrainingError, match=r"loss is nan at step 6 \(epoch 2\): training diverged.*"
+                                            r"last good checkpoint: .*last.safetensors \(epoch 1\)"):
+        train(config_from_dict(tiny_config(tiny_root, out)))
+    model, meta = load_model(out / "last.safetensors")
+    assert meta["epoch"] == 1 and all(torch.isfinite(p).all() for p in model.parameters())
+
+
+@pytest.mark.parametrize("model, message", [
+    ({"name": "bicubic"}, "has no parameters to train"),
+    ({"name": "no_such_model"}, "unknown model 'no_such_model'; available: "),
+    ({"name": "lidarsr_tiny", "kwargs": {"no_such_arg": 1}}, "unexpected keyword argument 'no_such_arg'"),
+    ({"name": "lidarsr_tiny", "kwargs": {"upscale": 2}}, "check data.factor against its upscale"),
+])
+def test_models_that_cannot_train_here(tiny_root, tmp_path, model, message):
+    with pytest.raises(TrainingError, match=message):
+        train(config_from_dict(tiny_config(tiny_root, tmp_path / "run") | {"model": model}))
+
+
+def test_loss_fn_by_hand():
+    target = torch.tensor([[[[0.0, 0.5], [1.0, 0.0]]]])
+    pred = torch.tensor([[[[0.2, 0.4], [1.3, 0.1]]]])
+    assert loss_fn(pred, target, "l1_log", False).item() == pytest.approx((0.2 + 0.1 + 0.3 + 0.1) / 4)
+    assert loss_fn(pred, target, "l1_log", True).item() == pytest.approx((0.1 + 0.3) / 2)
+    metres = 80 * (math.exp(0.5) - math.exp(0.4))
+    assert loss_fn(pred[..., :1, 1:], target[..., :1, 1:], "l1_m", False).item() == pytest.approx(metres, rel=1e-5)
+
+
+def test_param_groups_skip_biases_norms_and_listed_names():
+    class Toy(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv, self.norm = nn.Conv2d(1, 2, 3), nn.LayerNorm(2)
+            self.table, self.alpha = nn.Parameter(torch.zeros(5, 2)), nn.Parameter(torch.tensor(0.1))
+
+        def no_weight_decay(self):
+            return {"table"}
+
+    toy = Toy()
+    decay, plain = param_groups(toy, 0.05)
+    assert decay["weight_decay"] == 0.05 and plain["weight_decay"] == 0.0
+    assert [p is toy.conv.weight for p in decay["params"]] == [True]
+    assert {id(p) for p in plain["params"]} == {id(p) for p in (toy.conv.bias, toy.norm.weight, toy.norm.bias,
+                                                                  toy.table, toy.alpha)}
+
+
+def test_cli_reports_config_errors(tmp_path, capsys):
+    path = tmp_path / "cfg.yaml"
+    path.write_text(yaml.safe_dump(tiny_config(tmp_path, tmp_path / "run")))
+    assert main(["train", "--config", str(path), "train.epochs=many"]) == 2
+    assert "train.epochs: expected int, got 'many'" in capsys.readouterr().err
+
+
+def test_simulates_missing_data_then_reuses_it(tmp_path, capsys):
+    (tmp_path / "tiny16.yaml").write_text(yaml.safe_dump(TINY_SENSOR))
+    cfg = tiny_config(tmp_path / "sim", tmp_path / "run1", epochs=1, val_every=0)
+    cfg["schedule"] = {"name": "constant", "warmup_epochs": 0}
+    cfg["data"] |= {"split": [0.5, 0.5, 0.0],
+                    "simulate": {"sensor": str(tmp_path / "tiny16.yaml"), "sequences": 2, "frames": 4, "seed": 3}}
+    assert train(config_from_dict(cfg))["step"] == 2  # 4 frames of one sequence, batch 2
+    assert sorted(p.name for p in (tmp_path / "sim" / "sequences").iterdir()) == ["00", "01"]
+    assert len(list((tmp_path / "sim").rglob("*.bin"))) == 8 and not (tmp_path / ".sim.partial").exists()
+    assert "simulating 2 sequences x 4 frames" in capsys.readouterr().out
+    train(config_from_dict(cfg, [f"train.out_dir={tmp_path / 'run2'}"]))
+    assert "simulating" not in capsys.readouterr().out
+
+
+def test_cache_gives_the_same_run(tiny_root, tmp_path):
+    runs = [train(config_from_dict(tiny_config(tiny_root, tmp_path / str(cache), epochs=2, val_every=0),
+                                   [f"data.cache={cache}"])) for cache in (False, True)]
+    a, b = (load_file(str(tmp_path / str(cache) / "last.safetensors")) for cache in (False, True))
+    assert runs[0]["step"] == runs[1]["step"] == 8 and all(torch.equal(a[k], b[k]) for k in a)
