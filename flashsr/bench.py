@@ -1,0 +1,327 @@
+"""``flashsr benchmark``: latency of models and run modes, interleaved in one process (SPEC 5, Table III).
+
+Method:
+
+- Every (model, mode) pair is a *row*; modes: ``eager`` (PyTorch), ``compile`` (``torch.compile``), ``onnx``
+  (onnxruntime on the exported model, :mod:`flashsr.export`), ``bf16`` (eager under bfloat16 autocast). With
+  ``mc_samples > 0`` every learned model also gets a row ``<model>+MC(N)``: eager
+  :func:`~flashsr.models.mc_dropout.mc_predict` with ``N`` passes, ``mc_batch`` per forward, on a copy of the
+  model built with ``dropout=mc_dropout`` (0.1 by default; the official configs have no active dropout and MC
+  dropout needs one, SPEC 6; the rate does not change the cost).
+- Input: seeded ``(batch, 1, height, width)`` network-space images. All PyTorch calls run under
+  ``torch.inference_mode()`` on models in ``eval()``.
+- Each row is warmed up (``warmup`` calls; the first compiled call compiles), its peak memory is measured in one
+  extra call, then ``repeats`` rounds time every row once per round (round-robin, starting row rotated each round)
+  so that machine noise hits all rows alike.
+- Timing: ``time.perf_counter`` on CPU; on CUDA, CUDA events around the call and a synchronise (onnxruntime calls
+  are synchronous and timed with ``perf_counter`` after a synchronise).
+- Peak memory: CUDA ``torch.cuda.max_memory_allocated`` above the allocation before the call; CPU the peak
+  resident set during the call above the resident set before it, after freed heap memory is returned to the OS
+  (glibc ``malloc_trim``; Linux: ``VmHWM`` after resetting it through ``/proc/self/clear_refs``; elsewhere the
+  ``ru_maxrss`` increase, which misses peaks below earlier ones). onnxruntime keeps its own memory arena, so its
+  peak is taken on the row's first call (the arena grows then), PyTorch rows after the warm-up.
+- Reported per row: latency per call (median, p90), time per frame (median / batch), FPS (1 / median latency:
+  calls per second, i.e. frames/s of a stream processed one frame per call at batch 1) and throughput (batch /
+  median latency, frames/s at this batch), peak memory (MB), parameters.
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import platform
+import resource
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from flashsr.export import example_input, ort_session, to_onnx
+from flashsr.io import write_text_atomic
+from flashsr.models import create_model, list_models
+from flashsr.models.mc_dropout import mc_predict
+
+MODES = ("eager", "compile", "onnx", "bf16")
+
+
+@dataclass
+class Row:
+    """One benchmarked (model, mode); times in seconds per call of ``batch`` frames."""
+
+    label: str
+    model: str
+    mode: str
+    batch: int
+    params: int = 0
+    times: list[float] = field(default_factory=list)
+    peak_mb: float | None = None
+    error: str | None = None
+    call: Callable[[], Any] | None = field(default=None, repr=False)
+
+    def stats(self) -> dict[str, Any]:
+        """JSON-ready summary (median/p90 latency, per-frame time, FPS, throughput, memory)."""
+        out = {k: v for k, v in asdict(self).items() if k not in ("call", "times")}
+        if self.times:
+            med, p90 = float(np.median(self.times)), float(np.percentile(self.times, 90))
+            out.update(latency_median_s=med, latency_p90_s=p90, time_per_frame_s=med / self.batch,
+                       fps=1.0 / med, throughput_fps=self.batch / med, repeats=len(self.times))
+        return out
+
+
+def machine_info(device: torch.device) -> dict[str, Any]:
+    """CPU model, core count, torch/onnxruntime versions, threads and accelerator name."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                   if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    try:
+        import onnxruntime
+
+        ort = {"onnxruntime": onnxruntime.__version__, "onnxruntime_providers": onnxruntime.get_available_providers()}
+    except ImportError:
+        ort = {"onnxruntime": None}
+    return {
+        "cpu": cpu, "cpu_count": __import__("os").cpu_count(), "platform": platform.platform(),
+        "python": platform.python_version(), "torch": torch.__version__, **ort,
+        "threads": torch.get_num_threads(), "device": str(device),
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu,
+        "cuda": torch.version.cuda if device.type == "cuda" else None,
+    }
+
+
+# --- memory and timing ---------------------------------------------------------------------------------------
+
+def _status_kb(key: str) -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1])
+    raise KeyError(key)
+
+
+def _release_free_heap() -> None:
+    """Return freed heap memory to the OS (glibc ``malloc_trim``), so that a call's allocations show in the RSS."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
+def peak_memory_mb(call: Callable[[], Any], device: torch.device, torch_mode: bool) -> float | None:
+    """Peak memory of one ``call`` above the level before it, MB (see module docstring); None if unknown."""
+    if device.type == "cuda":
+        if not torch_mode:
+            return None  # onnxruntime's CUDA allocations are invisible to torch
+        torch.cuda.synchronize(device)
+        torch.cuda.reset_peak_memory_stats(device)
+        base = torch.cuda.memory_allocated(device)
+        call()
+        torch.cuda.synchronize(device)
+        return (torch.cuda.max_memory_allocated(device) - base) / 2**20
+    _release_free_heap()
+    try:
+        Path("/proc/self/clear_refs").write_text("5")  # resets VmHWM to the current RSS
+        base = _status_kb("VmRSS")
+        call()
+        return (_status_kb("VmHWM") - base) / 1024
+    except (OSError, KeyError):
+        base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        call()
+        return (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024
+
+
+def time_call(call: Callable[[], Any], device: torch.device, torch_mode: bool) -> float:
+    """Wall time of one ``call`` in seconds (CUDA events for PyTorch calls on CUDA)."""
+    if device.type == "cuda" and torch_mode:
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        call()
+        end.record()
+        end.synchronize()
+        return start.elapsed_time(end) / 1000.0
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    t0 = time.perf_counter()
+    call()
+    return time.perf_counter() - t0
+
+
+# --- rows ----------------------------------------------------------------------------------------------------
+
+def make_call(model: torch.nn.Module, mode: str, x: torch.Tensor, threads: int | None) -> Callable[[], Any]:
+    """A no-argument function running ``model`` on ``x`` in ``mode``."""
+    if mode == "eager":
+        return lambda: model(x)
+    if mode == "compile":
+        compiled = torch.compile(model)
+        return lambda: compiled(x)
+    if mode == "bf16":
+        def call() -> torch.Tensor:
+            with torch.autocast(x.device.type, dtype=torch.bfloat16):
+                return model(x)
+        return call
+    if mode == "onnx":
+        data = to_onnx(model, x.shape[-2], x.shape[-1], trace_batch=x.shape[0])
+        session = ort_session(data, threads=threads, device=x.device.type)
+        feed = {"input": x.cpu().numpy()}
+        return lambda: session.run(None, feed)
+    raise ValueError(f"unknown mode {mode!r}; choose from {MODES}")
+
+
+def build_rows(models: list[str], modes: list[str], x: torch.Tensor, *, mc_samples: int = 0, mc_batch: int = 8,
+               mc_dropout: float = 0.1, threads: int | None = None) -> list[Row]:
+    """Rows for every model x mode, plus ``+MC(N)`` rows; a row that fails to build carries its error."""
+    rows = []
+    Built = tuple[torch.nn.Module, Callable[[], Any]]
+
+    def add(label: str, name: str, mode: str, build: Callable[[], Built]) -> None:
+        row = Row(label, name, mode, x.shape[0])
+        try:
+            model, row.call = build()
+            row.params = sum(p.numel() for p in model.parameters())
+        except Exception as e:  # noqa: BLE001 - a failing mode is reported, the others still run
+            row.error = f"{type(e).__name__}: {e}"
+        rows.append(row)
+
+    def mc_row(name: str) -> Built:
+        model = create_model(name, dropout=mc_dropout).eval().to(x.device)
+        return model, lambda: mc_predict(model, x, samples=mc_samples, batch=mc_batch)
+
+    for name in models:
+        model = create_model(name).eval().to(x.device)
+        for mode in modes:
+            add(name, name, mode, lambda mode=mode: (model, make_call(model, mode, x, threads)))
+        if mc_samples and getattr(model, "learned", True):
+            add(f"{name}+MC({mc_samples})", name, "eager", lambda: mc_row(name))
+    return rows
+
+
+def run_rows(rows: list[Row], device: torch.device, *, repeats: int, warmup: int) -> None:
+    """Warm up, measure memory, then time all working rows round-robin (fills ``times``/``peak_mb``/``error``)."""
+    with torch.inference_mode():
+        for row in rows:
+            if row.error:
+                continue
+            torch_mode = row.mode != "onnx"
+            try:
+                if not torch_mode:
+                    row.peak_mb = peak_memory_mb(row.call, device, torch_mode)
+                for _ in range(warmup):
+                    time_call(row.call, device, torch_mode)
+                if torch_mode:
+                    row.peak_mb = peak_memory_mb(row.call, device, torch_mode)
+            except Exception as e:  # noqa: BLE001
+                row.error = f"{type(e).__name__}: {e}"
+        live = [r for r in rows if not r.error]
+        for r in range(repeats):
+            k = r % max(len(live), 1)
+            for row in live[k:] + live[:k]:
+                row.times.append(time_call(row.call, device, row.mode != "onnx"))
+
+
+# --- report --------------------------------------------------------------------------------------------------
+
+def ratios(stats: list[dict[str, Any]]) -> dict[str, float]:
+    """FLASH/TULIP per mode (``flash*`` vs ``tulip*`` with the same suffix) and TULIP+MC(N)/FLASH (eager)."""
+    t = {(s["label"], s["mode"]): s["time_per_frame_s"] for s in stats if "time_per_frame_s" in s}
+    out = {}
+    for (label, mode), value in t.items():
+        if label.startswith("flash") and "+" not in label:
+            tulip = "tulip" + label[len("flash"):]
+            if (tulip, mode) in t:
+                out[f"{label}/{tulip} [{mode}]"] = value / t[(tulip, mode)]
+            for (mc_label, mc_mode), mc_value in t.items():
+                if mc_label.startswith(tulip + "+MC(") and mode == "eager":
+                    out[f"{mc_label}/{label} [eager]"] = mc_value / value
+    return out
+
+
+def format_report(stats: list[dict[str, Any]], modes: list[str], machine: dict[str, Any]) -> str:
+    """Table III (Method | Time/frame per mode, ms), the ratios and a detail table."""
+    labels = list(dict.fromkeys(s["label"] for s in stats))
+    by = {(s["label"], s["mode"]): s for s in stats}
+
+    def cell(s: dict[str, Any] | None) -> str:
+        if s is None:
+            return "-"
+        return f"{1000 * s['time_per_frame_s']:.2f}" if "time_per_frame_s" in s else "error"
+
+    width = max(len("Method"), *map(len, labels))
+    lines = [f"{machine['device_name']} | torch {machine['torch']} | threads {machine['threads']}",
+             "Time/frame (ms, median)",
+             f"{'Method':<{width}} | " + " | ".join(f"{m:>9}" for m in modes)]
+    lines += [f"{label:<{width}} | " + " | ".join(f"{cell(by.get((label, m))):>9}" for m in modes)
+              for label in labels]
+    lines += [f"{name} = {value:.2f}" for name, value in ratios(stats).items()]
+    lines.append("")
+    lines.append(f"{'Method':<{width}} | {'mode':<7} | {'median ms':>9} | {'p90 ms':>8} | {'FPS':>7} | "
+                 f"{'frames/s':>8} | {'peak MB':>8} | params")
+    for s in stats:
+        if "time_per_frame_s" not in s:
+            lines.append(f"{s['label']:<{width}} | {s['mode']:<7} | error: {s.get('error')}")
+            continue
+        peak = f"{s['peak_mb']:.1f}" if s["peak_mb"] is not None else "-"
+        lines.append(f"{s['label']:<{width}} | {s['mode']:<7} | {1000 * s['latency_median_s']:>9.2f} | "
+                     f"{1000 * s['latency_p90_s']:>8.2f} | {s['fps']:>7.1f} | {s['throughput_fps']:>8.1f} | "
+                     f"{peak:>8} | {s['params']:,}")
+    return "\n".join(lines)
+
+
+def benchmark(models: list[str], modes: list[str], *, device: str = "cpu", batch: int = 1, height: int = 16,
+              width: int = 1024, repeats: int = 20, warmup: int = 2, mc_samples: int = 20, mc_batch: int = 8,
+              mc_dropout: float = 0.1, threads: int | None = None) -> dict[str, Any]:
+    """Run the benchmark; returns ``{"machine", "config", "results", "ratios"}`` (what ``--json`` writes)."""
+    config = dict(locals())
+    bad = sorted(set(modes) - set(MODES)) + sorted(set(models) - set(list_models()))
+    if bad:
+        raise ValueError(f"unknown mode(s)/model(s) {bad}; modes: {', '.join(MODES)}; models: flashsr models")
+    if threads:
+        torch.set_num_threads(threads)
+    dev = torch.device(device)
+    x = example_input(batch, height, width).to(dev)
+    rows = build_rows(models, modes, x, mc_samples=mc_samples, mc_batch=mc_batch, mc_dropout=mc_dropout,
+                      threads=threads)
+    run_rows(rows, dev, repeats=repeats, warmup=warmup)
+    stats = [row.stats() for row in rows]
+    return {"machine": machine_info(dev), "config": config, "results": stats, "ratios": ratios(stats)}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--models", default="flash,tulip", help="comma-separated registry names")
+    p.add_argument("--modes", default="eager,onnx", help=f"comma-separated, from {','.join(MODES)}")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
+    p.add_argument("--batch", type=int, default=1, help="frames per call")
+    p.add_argument("--height", type=int, default=16, help="input rows")
+    p.add_argument("--width", type=int, default=1024, help="input columns")
+    p.add_argument("--repeats", type=int, default=20, help="timed rounds (each times every row once)")
+    p.add_argument("--warmup", type=int, default=2, help="untimed calls per row first")
+    p.add_argument("--mc-samples", type=int, default=20, help="MC-dropout passes for the +MC rows (0: no MC rows)")
+    p.add_argument("--mc-batch", type=int, default=8, help="MC passes per forward")
+    p.add_argument("--mc-dropout", type=float, default=0.1, help="dropout rate of the models in the +MC rows")
+    p.add_argument("--threads", type=int, default=None, help="torch and onnxruntime intra-op threads")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    modes = [m for m in args.modes.split(",") if m]
+    try:
+        result = benchmark([m for m in args.models.split(",") if m], modes, device=args.device,
+                           batch=args.batch, height=args.height, width=args.width, repeats=args.repeats,
+                           warmup=args.warmup, mc_samples=args.mc_samples, mc_batch=args.mc_batch,
+                           mc_dropout=args.mc_dropout, threads=args.threads)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(format_report(result["results"], modes, result["machine"]))
+    if args.json:
+        write_text_atomic(args.json, json.dumps(result, indent=1))
+        print(f"wrote {args.json}")
+    failed = [s for s in result["results"] if s.get("error")]
+    for s in failed:
+        print(f"error in {s['label']} [{s['mode']}]: {s['error']}", file=sys.stderr)
+    return 1 if failed else 0

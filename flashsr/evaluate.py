@@ -1,0 +1,223 @@
+"""``flashsr evaluate``: run models over a dataset and score every frame with :mod:`flashsr.metrics`.
+
+``flashsr evaluate --model NAME|CKPT [--compare M2 M3 ...] --data DIR --out DIR [--protocol tulip|valid|both]``
+
+Each scan under ``--data`` (:func:`flashsr.data.find_scans`) is projected with the sensor (ground truth, metres),
+rows ``0::factor`` are the model's input (network space ``log1p(r/80)``), and the raw prediction (metres, before
+any clipping or copy-back, which the protocol does) is scored by :func:`flashsr.metrics.evaluate_frame`.
+``--protocol both`` (the default) scores every prediction under both protocols, so the model runs once.
+
+Written atomically into ``--out``: ``metrics.csv`` (one row per frame, model and protocol), ``summary.json``
+(protocols, dataset, models, git commit, sensor, settings, frame count, means and undefined counts) and
+``table.md`` (the paper's layout: Table I overall MAE/CD/IoU/F1, Table II near/far, Table III precision/recall).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from flashsr import __version__
+from flashsr.data import find_scans, load_range_image
+from flashsr.infer import Upsampler
+from flashsr.io import write_text_atomic
+from flashsr.metrics import DEFAULT_BINS, PROTOCOLS, RANGE_WINDOW, aggregate, check_bins, evaluate_frame, metric_name
+from flashsr.models.mc_dropout import mc_filter, mc_predict
+from flashsr.projection import clip_range, downsample, from_network, to_network
+from flashsr.sensors import Sensor
+
+def _bin(text: str) -> tuple[str, tuple[float, float]]:
+    try:
+        name, lo, hi = text.split(":")
+        return name, (float(lo), float(hi))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NAME:LO:HI (metres), got {text!r}") from None
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", help="registry name (see `flashsr models`) or checkpoint (.safetensors, official .pth)")
+    p.add_argument("--compare", nargs="+", default=[], metavar="MODEL", help="more models for the same table")
+    p.add_argument("--data", required=True, type=Path, help="folder of scans (KITTI raw/odometry or plain) or a file")
+    p.add_argument("--out", required=True, type=Path, help="output folder for metrics.csv, summary.json, table.md")
+    p.add_argument("--sensor", default=None,
+                   help="sensor name or YAML (default: the checkpoints' sensor, else kitti-tulip)")
+    p.add_argument("--protocol", choices=[*PROTOCOLS, "both"], default="both",
+                   help="tulip: SPEC 4 as published (empty pixels at the origin); valid: empty pixels dropped")
+    p.add_argument("--mc-samples", type=int, default=0, metavar="N",
+                   help="MC-dropout passes (0: off): the mean in metres, with LiDAR-SR's filter (mc_filter: pixels "
+                        "with std > 0.03 x mean emptied); needs a model with dropout")
+    p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N scans (sorted)")
+    p.add_argument("--voxel-size", type=float, default=0.1, help="voxel edge for IoU/P/R/F1, metres")
+    p.add_argument("--bins", nargs="+", type=_bin, default=list(DEFAULT_BINS.items()), metavar="NAME:LO:HI",
+                   help="range bins [LO, HI) metres (default near:0:30 far:30:60)")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
+                   help="cpu, cuda, cuda:N (metrics run there too)")
+
+
+@torch.no_grad()
+def predict(upsampler: Upsampler, gt: torch.Tensor, mc_samples: int = 0) -> torch.Tensor:
+    """Raw prediction ``(H, W)`` metres from the measured rows of ``gt`` ``(H, W)`` metres (on the model's
+    device): no 2-80 m window and no copy-back of measured rows, since the protocol applies both after MAE."""
+    low = downsample(gt, upsampler.factor, upsampler.offset)
+    if upsampler.input_window is not None:
+        low = clip_range(low, *upsampler.input_window)
+    x = to_network(low)[None, None]
+    if mc_samples:
+        pred = mc_filter(*mc_predict(upsampler.model, x, samples=mc_samples, transform=from_network))
+    else:
+        pred = from_network(upsampler.model(x))
+    if tuple(pred.shape[-2:]) != tuple(gt.shape):
+        raise ValueError(f"model returned {tuple(pred.shape[-2:])} for input {tuple(low.shape)}, "
+                         f"expected {tuple(gt.shape)}")
+    return pred[0, 0].float()
+
+
+def git_commit() -> str:
+    """``git describe --always --dirty`` of the flashsr source tree, or ``"unknown"`` outside a checkout."""
+    repo = Path(__file__).resolve().parents[1]
+    try:
+        top = subprocess.run(["git", "rev-parse", "--show-toplevel"], cwd=repo, capture_output=True, text=True,
+                             timeout=10).stdout.strip()
+        if not top or Path(top).resolve() != repo:  # an installed copy inside some other repository
+            return "unknown"
+        return subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=repo,
+                              capture_output=True, text=True, timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _json_safe(obj):
+    """NaN -> None recursively (JSON has no NaN)."""
+    if isinstance(obj, float) and math.isnan(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+def _csv(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def _number(value: float | None) -> str:
+    return "n/a" if value is None or math.isnan(value) else f"{value:.4f}"
+
+
+def _markdown(header: list[str], body: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in body]
+
+
+def table_markdown(summary: dict) -> str:
+    """The paper's tables for every protocol of ``summary`` (see :func:`run`), with a provenance header."""
+    bins = list(summary["bins"])
+    factors = set(summary["factor"].values())
+    factors = factors.pop() if len(factors) == 1 else ", ".join(f"{f} (`{m}`)" for m, f in summary["factor"].items())
+    lines = ["# flashsr evaluation", "",
+             f"- dataset: `{summary['dataset']}` ({summary['n_frames']} frames)",
+             f"- models: {', '.join(f'`{m}`' for m in summary['models'])}",
+             f"- sensor: `{summary['sensor']['name']}`; measured rows 0::factor, factor {factors}; "
+             "prediction window {:g}-{:g} m".format(*summary["range_window"]),
+             f"- voxels {summary['voxel_size']:g} m (grid anchored at the sensor); bins "
+             + ", ".join(f"{b} [{lo:g}, {hi:g}) m" for b, (lo, hi) in summary["bins"].items())
+             + "; MAE (m), CD (m²)",
+             f"- MC dropout: {summary['mc_samples'] or 'off'}",
+             f"- flashsr {summary['flashsr_version']}, commit `{summary['commit']}`"]
+    for protocol in summary["protocols"]:
+        results = {m: summary["results"][m][protocol] for m in summary["models"]}
+        mean = {m: r["mean"] for m, r in results.items()}
+
+        def rows(metrics: list[str]) -> list[list[str]]:
+            return [[f"`{m}`"] + [_number(mean[m].get(k)) for k in metrics] for m in summary["models"]]
+
+        overall = ["mae", "cd", "iou", "f1"]
+        binned = [metric_name(k, b) for b in bins for k in overall]
+        pr = [metric_name(k, b) for b in ["all", *bins] for k in ("precision", "recall")]
+        lines += ["", f"## Protocol `{protocol}`", "", "Table I: overall", ""]
+        lines += _markdown(["Method", "MAE", "CD", "IoU", "F1"], rows(overall))
+        lines += ["", "Table II: by range bin", ""]
+        lines += _markdown(["Method"] + [f"{b} {k}" for b in bins for k in ("MAE", "CD", "IoU", "F1")], rows(binned))
+        lines += ["", "Table III: voxel precision / recall", ""]
+        lines += _markdown(["Method", "P", "R"] + [f"{b} {k}" for b in bins for k in "PR"], rows(pr))
+        undefined = [f"`{m}` {k}: {n}" for m, r in results.items() for k, n in r["n_undefined"].items() if n]
+        if undefined:
+            lines += ["", "Frames with an undefined value, excluded from that mean: " + ", ".join(undefined)]
+    return "\n".join(lines) + "\n"
+
+
+def score(upsamplers: dict[str, Upsampler], files: list[Path], root: Path, sensor: Sensor, protocols: tuple[str, ...],
+          *, device: str, mc_samples: int, voxel_size: float,
+          bins: dict[str, tuple[float, float]]) -> list[tuple[str, str, str, dict[str, float]]]:
+    """``(model, protocol, frame path relative to root, metrics)`` for every frame, model and protocol."""
+    scores = []
+    for path in tqdm(files, desc="evaluate", unit="frame"):
+        gt = torch.from_numpy(load_range_image(path, sensor)).to(device)
+        for name, upsampler in upsamplers.items():
+            pred = predict(upsampler, gt, mc_samples)
+            for protocol in protocols:
+                try:
+                    metrics = evaluate_frame(pred, gt, sensor, protocol, upsampler.factor, voxel_size=voxel_size,
+                                             bins=bins)
+                except ValueError as e:
+                    raise ValueError(f"{path}, model {name}: {e}") from e
+                scores.append((name, protocol, str(path.relative_to(root)), metrics))
+    return scores
+
+
+def run(args: argparse.Namespace) -> int:
+    models = list(dict.fromkeys(([args.model] if args.model else []) + args.compare))
+    if not models:
+        print("flashsr evaluate: error: give --model and/or --compare", file=sys.stderr)
+        return 2
+    try:
+        bins = dict(args.bins)
+        check_bins(bins)
+        files = find_scans(args.data)[: args.limit]
+        if not files:
+            raise FileNotFoundError(f"{args.data}: no scan files found")
+        upsamplers = {m: Upsampler.load(m, device=args.device, sensor=args.sensor) for m in models}
+        sensors = {u.sensor for u in upsamplers.values()}
+        if len(sensors) > 1:
+            raise ValueError(f"the models use different sensors ({', '.join(s.name for s in sensors)}); "
+                             "pass --sensor")
+    except (ValueError, KeyError, OSError) as e:
+        print(f"flashsr evaluate: error: {e}", file=sys.stderr)
+        return 2
+    sensor = sensors.pop()
+    protocols = PROTOCOLS if args.protocol == "both" else (args.protocol,)
+    try:
+        scores = score(upsamplers, files, args.data if args.data.is_dir() else args.data.parent, sensor, protocols,
+                       device=args.device, mc_samples=args.mc_samples, voxel_size=args.voxel_size, bins=bins)
+    except ValueError as e:  # a bad scan file, a model without dropout for MC, a NaN prediction
+        print(f"flashsr evaluate: error: {e}", file=sys.stderr)
+        return 1
+    summary = {
+        "protocols": list(protocols), "dataset": str(args.data.resolve()), "models": models,
+        "commit": git_commit(), "flashsr_version": __version__, "sensor": sensor.to_dict(),
+        "factor": {m: u.factor for m, u in upsamplers.items()}, "n_frames": len(files),
+        "voxel_size": args.voxel_size, "bins": bins, "range_window": list(RANGE_WINDOW),
+        "mc_samples": args.mc_samples,
+        "results": {m: {p: aggregate(s for m2, p2, _, s in scores if (m2, p2) == (m, p)) for p in protocols}
+                    for m in models},
+    }
+    table = table_markdown(summary)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(args.out / "metrics.csv", _csv([{"model": m, "protocol": p, "frame": f} | s
+                                                      for m, p, f, s in scores]))
+    write_text_atomic(args.out / "summary.json", json.dumps(_json_safe(summary), indent=1) + "\n")
+    write_text_atomic(args.out / "table.md", table)
+    print(table + f"\nwrote {args.out}/metrics.csv, summary.json, table.md")
+    return 0

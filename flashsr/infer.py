@@ -1,0 +1,242 @@
+"""Inference: up-sample range images and point clouds with any flashsr model (``Upsampler``).
+
+Data path (DESIGN "one data path"): low-res points --project(sensor.low_res(factor))--> ``(h, W)`` metres
+--log1p(r/80)--> model --80*expm1--> ``(H, W)`` metres --keep 2-80 m, copy measured rows back--> unproject.
+
+Decisions:
+
+- **Measured data is never altered.** The output image holds the input rows ``offset::factor`` bit-exactly; the
+  output point cloud is *every* input point, in input order, bit-exactly (also points that lost their pixel to
+  another point, or that fall outside the low-res field of view), followed by the points unprojected from the
+  predicted rows only. Predicted pixels outside ``valid_range`` (2-80 m, FLASH/TULIP) are dropped.
+- Predicted points carry the input's extra columns (intensity, ...) as 0; with ``with_std`` one more column holds
+  the MC-dropout std in metres (0 for measured points).
+- ``drop_beams=K`` simulates a low-res sensor from a high-res scan: only points whose high-res row
+  (:func:`flashsr.projection.point_rows`) is in ``offset::K`` are kept, and they are the "input" above, so the
+  output can be scored against the original scan. ``K`` must equal the model's factor.
+- MC dropout (``mc_samples=N``) follows LiDAR-SR: per-pixel mean/std over N passes in metres, a predicted pixel
+  with ``std > max_rel_std * mean`` is emptied. The model needs a dropout layer with ``p > 0`` (build it with
+  ``dropout=0.1``, say); otherwise :func:`flashsr.models.mc_dropout.mc_predict` raises.
+- ``amp`` runs the model under autocast: float16 on CUDA, bfloat16 on CPU; outputs are cast back to float32.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from flashsr.models import create_model, list_models
+from flashsr.models.mc_dropout import mc_filter, mc_predict
+from flashsr.projection import clip_range, from_network, point_rows, project, to_network, unproject
+from flashsr.sensors import DEFAULT_SENSOR, Sensor, get_sensor, sensor_from_dict
+
+#: Keys that only an official FLASH state dict has (TULIP's has neither).
+_FLASH_KEYS = ("freq_weight", "skip_connections.", "encoder_layers.")
+
+
+def official_family(keys: Iterable[str]) -> str:
+    """``"flash"`` or ``"tulip"`` from the key names of an official state dict (SPEC 3, shared/reference)."""
+    return "flash" if any(k in key for key in keys for k in _FLASH_KEYS) else "tulip"
+
+
+def model_upscale(model: nn.Module, default: int = 4) -> int:
+    """Vertical factor of a registry model (``model.upscale`` or ``model.config.upscale``)."""
+    upscale = getattr(model, "upscale", None) or getattr(getattr(model, "config", None), "upscale", None)
+    return int(upscale or default)
+
+
+@dataclass
+class Prediction:
+    """Result of :meth:`Upsampler.predict`.
+
+    Attributes:
+        range: ``(B, H, W)`` float32 metres; measured rows are the input, predicted pixels are 0 or in
+            ``valid_range``.
+        std: ``(B, H, W)`` float32 MC-dropout std in metres (0 on measured rows), or None without MC dropout.
+    """
+
+    range: np.ndarray
+    std: np.ndarray | None = None
+
+
+class Upsampler:
+    """A model plus everything needed to apply it to range images and point clouds.
+
+    Args:
+        model: maps ``(B, 1, h, W)`` network-space images to ``(B, 1, factor*h, W)``.
+        sensor: default high-res sensor (name, YAML path, dict or :class:`Sensor`).
+        factor: vertical factor (default: read from the model, else 4).
+        offset: low-res rows are high-res rows ``offset::factor`` (TULIP: 0).
+        device: torch device (``"cpu"``, ``"cuda"``, ``"cuda:1"``).
+        amp: autocast the model (float16 on CUDA, bfloat16 on CPU).
+        valid_range: predicted ranges outside ``[min, max]`` metres are dropped.
+        input_window: when set, input pixels outside ``[min, max]`` metres are zeroed *before the model* (official
+            FLASH training did this); the measured rows copied to the output stay unfiltered.
+    """
+
+    def __init__(self, model: nn.Module, *, sensor: "Sensor | str | dict" = DEFAULT_SENSOR,
+                 factor: int | None = None, offset: int = 0, device: "str | torch.device" = "cpu",
+                 amp: bool = False, valid_range: tuple[float, float] = (2.0, 80.0),
+                 input_window: tuple[float, float] | None = None) -> None:
+        self.device = torch.device(device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device {device!r} requested but CUDA is not available")
+        self.model = model.eval().to(self.device)
+        self.sensor = get_sensor(sensor)
+        self.factor = factor or model_upscale(model)
+        self.offset, self.amp = offset, amp
+        self.valid_range, self.input_window = valid_range, input_window
+        if not 0 <= offset < self.factor:
+            raise ValueError(f"need 0 <= offset < factor, got offset={offset}, factor={self.factor}")
+
+    # --- construction ------------------------------------------------------------------------------------------
+
+    @classmethod
+    def from_name(cls, name: str, *, device: "str | torch.device" = "cpu", amp: bool = False,
+                  sensor: "Sensor | str | dict" = DEFAULT_SENSOR, **overrides) -> "Upsampler":
+        """A registry model (``"bicubic"``, ``"flash_tiny"``, ...) built with ``overrides``; learned models get
+        their random initial weights (use :meth:`from_checkpoint` for trained ones)."""
+        return cls(create_model(name, **overrides), sensor=sensor, device=device, amp=amp)
+
+    @classmethod
+    def from_checkpoint(cls, path: "str | Path", device: "str | torch.device" = "cpu", amp: bool = False, *,
+                        family: str | None = None, sensor: "Sensor | str | dict | None" = None,
+                        **overrides) -> "Upsampler":
+        """Load a ``.safetensors`` checkpoint written by flashsr's training code, or an official TULIP/FLASH
+        ``.pth``/``.pt`` (``family`` ``"tulip"``/``"flash"``, detected from the key names when None).
+
+        A flashsr checkpoint carries its model config, sensor, factor (and training ``range_window``, used as
+        ``input_window``); an official one is the KITTI setup: ``kitti-tulip`` sensor, factor 4, and for FLASH the
+        2-80 m input window of its training script. ``sensor`` overrides the stored sensor; ``overrides`` go to
+        ``load_official`` (e.g. ``dropout=0.1`` for MC dropout).
+        """
+        path = Path(path)
+        if path.suffix == ".safetensors":
+            from flashsr.train.checkpoint import load_model
+
+            if overrides:
+                raise TypeError(f"model overrides {sorted(overrides)} only apply to official .pth checkpoints")
+            model, meta = load_model(path, device=str(device))
+            window = meta.get("range_window")
+            return cls(model, sensor=sensor or sensor_from_dict(meta["sensor"]), factor=meta.get("factor"),
+                       device=device, amp=amp, input_window=tuple(window) if window else None)
+        from flashsr.models.official import load_official, read_checkpoint
+
+        checkpoint = read_checkpoint(path)
+        family = family or official_family(checkpoint.get("model", checkpoint))
+        return cls(load_official(checkpoint, family, **overrides), sensor=sensor or DEFAULT_SENSOR, factor=4,
+                   device=device, amp=amp, input_window=(2.0, 80.0) if family.startswith("flash") else None)
+
+    @classmethod
+    def load(cls, spec: "str | Path", *, device: "str | torch.device" = "cpu", amp: bool = False,
+             sensor: "Sensor | str | dict | None" = None) -> "Upsampler":
+        """``spec`` is a checkpoint file (:meth:`from_checkpoint`) or a registry name (:meth:`from_name`)."""
+        if Path(spec).is_file():
+            return cls.from_checkpoint(spec, device=device, amp=amp, sensor=sensor)
+        if str(spec) in list_models():
+            return cls.from_name(str(spec), device=device, amp=amp, sensor=sensor or DEFAULT_SENSOR)
+        raise FileNotFoundError(f"{spec}: neither a checkpoint file nor a registered model "
+                                f"({', '.join(list_models())})")
+
+    # --- range images ------------------------------------------------------------------------------------------
+
+    def _autocast(self) -> torch.autocast:
+        dtype = torch.float16 if self.device.type == "cuda" else torch.bfloat16
+        return torch.autocast(self.device.type, dtype=dtype, enabled=self.amp)
+
+    def predict(self, low_m: np.ndarray, *, mc_samples: int = 0, max_rel_std: float = 0.03,
+                mc_batch: int = 8) -> Prediction:
+        """Up-sample ``(B, h, W)`` (or ``(h, W)``) low-res range images in metres; see :class:`Prediction`.
+
+        ``mc_samples > 0`` switches to MC dropout (``mc_batch`` passes per forward) and the LiDAR-SR filter.
+        """
+        low = np.asarray(low_m, dtype=np.float32)
+        low = low[None] if low.ndim == 2 else low
+        if low.ndim != 3:
+            raise ValueError(f"expected (h, W) or (B, h, W) range images, got shape {low.shape}")
+        net_in = low if self.input_window is None else clip_range(low, *self.input_window)
+        x = to_network(torch.from_numpy(net_in)).to(self.device)[:, None]
+        std = None
+        with torch.inference_mode(), self._autocast():
+            if mc_samples:
+                mean, std = mc_predict(self.model, x, samples=mc_samples, batch=mc_batch,
+                                       transform=lambda y: from_network(y.float()))
+                pred = mc_filter(mean, std, max_rel_std)
+            else:
+                pred = from_network(self.model(x).float())
+        pred = clip_range(pred[:, 0], *self.valid_range).cpu().numpy()
+        if pred.shape[1] != low.shape[1] * self.factor:
+            raise ValueError(f"model returned {pred.shape[1]} rows for {low.shape[1]}, expected factor {self.factor}")
+        pred[:, self.offset::self.factor] = low
+        if std is not None:
+            std = std[:, 0].float().cpu().numpy()
+            std[:, self.offset::self.factor] = 0.0
+        return Prediction(pred, std)
+
+    def upsample_image(self, low_m: np.ndarray, **mc) -> np.ndarray:
+        """``(h, W)`` -> ``(H, W)`` (or ``(B, h, W)`` -> ``(B, H, W)``) metres; ``mc`` as in :meth:`predict`."""
+        pred = self.predict(low_m, **mc).range
+        return pred[0] if np.ndim(low_m) == 2 else pred
+
+    # --- point clouds ------------------------------------------------------------------------------------------
+
+    def keep_beams(self, points: np.ndarray, sensor: Sensor, k: int) -> np.ndarray:
+        """Points of a high-res scan whose ``sensor`` row is in ``offset::k`` (a simulated low-res scan)."""
+        if k != self.factor:
+            raise ValueError(f"drop_beams={k} but the model up-samples by {self.factor}")
+        rows = point_rows(points, sensor)
+        return points[(rows >= 0) & (rows % k == self.offset)]
+
+    def upsample_batch(self, frames: Sequence[np.ndarray], *, sensor: "Sensor | str | dict | None" = None,
+                       drop_beams: int | None = None, mc_samples: int = 0, max_rel_std: float = 0.03,
+                       with_std: bool = False, batch: int = 8) -> list[np.ndarray]:
+        """Up-sample several scans, ``batch`` frames per forward pass; returns one array per frame.
+
+        Args:
+            frames: ``(N_i, C)`` float32 points (x, y, z metres, then intensity/extras) of low-res scans, or of
+                high-res scans with ``drop_beams``.
+            sensor: high-res sensor (default: the Upsampler's); low-res scans are projected with
+                ``sensor.low_res(factor, offset)``.
+            drop_beams: keep only high-res rows ``offset::drop_beams`` of each scan first (see module docstring).
+            mc_samples, max_rel_std: MC dropout (see :meth:`predict`).
+            with_std: append the MC std (metres) as a last column.
+
+        Returns:
+            per frame ``(N_i + P_i, C [+1])`` float32: the input points bit-exactly, then ``P_i`` predicted points.
+        """
+        if with_std and not mc_samples:
+            raise ValueError("with_std needs mc_samples > 0")
+        sensor = self.sensor if sensor is None else get_sensor(sensor)
+        if sensor.beams % self.factor:
+            raise ValueError(f"sensor {sensor.name!r} has {sensor.beams} beams, not divisible by {self.factor}")
+        low_sensor = sensor.low_res(self.factor, self.offset)
+        inputs = [self.keep_beams(p, sensor, drop_beams) if drop_beams else np.asarray(p) for p in frames]
+        out: list[np.ndarray] = []
+        for start in range(0, len(inputs), batch):
+            chunk = inputs[start:start + batch]
+            pred = self.predict(np.stack([project(p, low_sensor).range for p in chunk]), mc_samples=mc_samples,
+                                max_rel_std=max_rel_std)
+            for i, points in enumerate(chunk):
+                std = pred.std[i] if with_std else None
+                out.append(self._merge(points, pred.range[i], std, sensor))
+        return out
+
+    def upsample(self, points: np.ndarray, **kwargs) -> np.ndarray:
+        """Up-sample one scan; keyword arguments as in :meth:`upsample_batch`."""
+        return self.upsample_batch([points], **kwargs)[0]
+
+    def _merge(self, points: np.ndarray, range_m: np.ndarray, std: np.ndarray | None, sensor: Sensor) -> np.ndarray:
+        """Input points followed by the points of the predicted (non-measured) rows of ``range_m (H, W)``."""
+        predicted = range_m.copy()
+        predicted[self.offset::self.factor] = 0.0
+        new = unproject(predicted, sensor)
+        extra = points.shape[1] - 3 + (std is not None)
+        new = np.concatenate([new, np.zeros((len(new), extra), np.float32)], axis=1)
+        if std is not None:
+            new[:, -1] = std[predicted > 0]
+            points = np.concatenate([points, np.zeros((len(points), 1), points.dtype)], axis=1)
+        return np.concatenate([points.astype(np.float32, copy=False), new])

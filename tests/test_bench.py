@@ -1,0 +1,53 @@
+"""``flashsr benchmark`` on CPU with tiny configs: Table III layout, ratios, onnxruntime next to PyTorch, JSON."""
+import json
+
+import pytest
+
+from flashsr.bench import ratios
+from flashsr.cli import main
+
+pytest.importorskip("onnxruntime")
+
+
+def test_benchmark_tiny_models(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    rc = main(["benchmark", "--models", "flash_tiny,tulip_tiny", "--repeats", "3", "--modes", "eager,onnx",
+               "--mc-samples", "2", "--mc-batch", "2", "--width", "256", "--warmup", "1", "--threads", "1",
+               "--json", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    header = next(line for line in text.splitlines() if line.startswith("Method"))
+    assert [cell.strip() for cell in header.split("|")] == ["Method", "eager", "onnx"]  # ORT next to PyTorch
+    assert "flash_tiny/tulip_tiny [eager] = " in text and "flash_tiny/tulip_tiny [onnx] = " in text
+    assert "tulip_tiny+MC(2)/flash_tiny [eager] = " in text
+    data = json.loads(out.read_text())
+    assert {"cpu", "torch", "threads", "device_name"} <= set(data["machine"]) and data["machine"]["threads"] == 1
+    rows = {(r["label"], r["mode"]): r for r in data["results"]}
+    assert set(rows) == {("flash_tiny", "eager"), ("flash_tiny", "onnx"), ("flash_tiny+MC(2)", "eager"),
+                         ("tulip_tiny", "eager"), ("tulip_tiny", "onnx"), ("tulip_tiny+MC(2)", "eager")}
+    for r in rows.values():
+        assert r["repeats"] == 3 and 0 < r["latency_median_s"] <= r["latency_p90_s"]
+        assert r["throughput_fps"] == pytest.approx(1 / r["latency_median_s"]) and r["peak_mb"] is not None
+    assert rows[("flash_tiny", "eager")]["params"] > 0
+
+
+def test_unknown_model_refused(capsys):
+    assert main(["benchmark", "--models", "nope", "--repeats", "1"]) == 2
+    assert "nope" in capsys.readouterr().err
+
+
+def test_ratios():
+    stats = [{"label": "flash", "mode": "eager", "time_per_frame_s": 0.18},
+             {"label": "tulip", "mode": "eager", "time_per_frame_s": 0.14},
+             {"label": "tulip+MC(20)", "mode": "eager", "time_per_frame_s": 1.4}]
+    r = ratios(stats)
+    assert r["flash/tulip [eager]"] == pytest.approx(0.18 / 0.14)
+    assert r["tulip+MC(20)/flash [eager]"] == pytest.approx(1.4 / 0.18)
+
+
+@pytest.mark.slow
+def test_compile_and_bf16_modes(capsys):
+    assert main(["benchmark", "--models", "bicubic", "--modes", "eager,compile,bf16", "--repeats", "2",
+                 "--mc-samples", "0", "--width", "256", "--warmup", "1"]) == 0
+    header = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("Method"))
+    assert [cell.strip() for cell in header.split("|")] == ["Method", "eager", "compile", "bf16"]

@@ -1,0 +1,142 @@
+"""``flashsr evaluate`` end to end on real KITTI scans: files, provenance, table layout, checkpoint and MC branches,
+and clear errors."""
+import csv
+import json
+import math
+import shutil
+
+import pytest
+import torch
+import yaml
+
+from flashsr.cli import main
+from flashsr.evaluate import table_markdown
+from flashsr.models import create_model
+from flashsr.sensors import get_sensor
+
+SCANS = ["kitti_raw_seqA_0000000000.bin", "kitti_raw_seqA_0000000003.bin"]
+
+
+@pytest.fixture(scope="module")
+def two_scans(real_data, tmp_path_factory):
+    root = tmp_path_factory.mktemp("kitti")
+    for name in SCANS:
+        shutil.copy(real_data / "kitti-hdl64" / name, root / name)
+    return root
+
+
+@pytest.fixture(scope="module")
+def compared(two_scans, tmp_path_factory):
+    """One run comparing the three interpolation baselines under both protocols."""
+    out = tmp_path_factory.mktemp("eval")
+    assert main(["evaluate", "--model", "bicubic", "--compare", "nearest", "bilinear", "--data", str(two_scans),
+                 "--out", str(out)]) == 0
+    return out
+
+
+def read_rows(out):
+    with open(out / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.real
+@pytest.mark.slow
+def test_files_and_provenance(compared, two_scans):
+    rows = read_rows(compared)
+    assert len(rows) == 2 * 3 * 2  # frames x models x protocols
+    assert {r["frame"] for r in rows} == set(SCANS)
+    summary = json.loads((compared / "summary.json").read_text())
+    assert summary["protocols"] == ["tulip", "valid"] and summary["models"] == ["bicubic", "nearest", "bilinear"]
+    assert summary["n_frames"] == 2 and summary["dataset"] == str(two_scans.resolve())
+    assert summary["sensor"]["name"] == "kitti-tulip" and summary["commit"]
+    table = (compared / "table.md").read_text()
+    for text in ("Table I", "Table II", "Table III", "## Protocol `tulip`", "## Protocol `valid`", "`nearest`",
+                 summary["commit"], "near MAE", "far F1"):
+        assert text in table
+    assert not list(compared.glob(".*.tmp"))  # atomic writes leave no temporary files
+
+
+@pytest.mark.real
+@pytest.mark.slow
+def test_baseline_means_are_sane(compared):
+    """Observed on the real scans (and stable: parameter-free models): all MAE finite and positive; nearest has
+    a lower MAE and CD than bicubic (interpolating across depth edges makes points in mid-air); the ``valid``
+    protocol's MAE (valid GT pixels only) differs from ``tulip``'s (all pixels)."""
+    res = json.loads((compared / "summary.json").read_text())["results"]
+    for model in ("bicubic", "nearest", "bilinear"):
+        for protocol in ("tulip", "valid"):
+            mean = res[model][protocol]["mean"]
+            assert 0 < mean["mae"] < 5 and 0 < mean["cd"] < 5 and 0 < mean["iou"] < 1 and 0 < mean["f1"] < 1
+            assert all(n == 0 for n in res[model][protocol]["n_undefined"].values())
+        assert res[model]["tulip"]["mean"]["mae"] != res[model]["valid"]["mean"]["mae"]
+    for protocol in ("tulip", "valid"):
+        assert res["nearest"][protocol]["mean"]["mae"] < res["bicubic"][protocol]["mean"]["mae"]
+        assert res["nearest"][protocol]["mean"]["cd"] < res["bicubic"][protocol]["mean"]["cd"]
+
+
+@pytest.mark.real
+@pytest.mark.slow
+def test_checkpoint_branch_matches_registry(compared, two_scans, tmp_path):
+    from flashsr.train.checkpoint import save_weights
+
+    ckpt = tmp_path / "bicubic.safetensors"
+    save_weights(ckpt, create_model("bicubic"), {"model": "bicubic", "sensor": get_sensor().to_dict(), "factor": 4})
+    out = tmp_path / "out"
+    assert main(["evaluate", "--model", str(ckpt), "--data", str(two_scans), "--protocol", "tulip",
+                 "--out", str(out)]) == 0
+    got = {r["frame"]: r for r in read_rows(out)}
+    ref = {r["frame"]: r for r in read_rows(compared) if r["model"] == "bicubic" and r["protocol"] == "tulip"}
+    assert got.keys() == ref.keys()
+    for frame, row in got.items():
+        assert row["model"] == str(ckpt)
+        assert {k: float(v) for k, v in row.items() if k not in ("model", "frame", "protocol")} == pytest.approx(
+            {k: float(v) for k, v in ref[frame].items() if k not in ("model", "frame", "protocol")})
+
+
+@pytest.fixture
+def small_sensor(tmp_path):
+    path = tmp_path / "small.yaml"
+    path.write_text(yaml.safe_dump({"name": "small", "beams": 16, "width": 256, "fov_up_deg": 2.0,
+                                    "fov_down_deg": -24.8}))
+    return path
+
+
+@pytest.mark.real
+def test_mc_dropout_and_custom_bins(two_scans, small_sensor, tmp_path):
+    torch.manual_seed(0)
+    out = tmp_path / "mc"
+    assert main(["evaluate", "--model", "lidarsr_tiny", "--data", str(two_scans), "--limit", "1",
+                 "--sensor", str(small_sensor), "--mc-samples", "2", "--protocol", "valid",
+                 "--bins", "close:0:10", "mid:10:40", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mc_samples"] == 2 and summary["sensor"]["name"] == "small" and summary["n_frames"] == 1
+    mean = summary["results"]["lidarsr_tiny"]["valid"]["mean"]
+    assert set(mean) >= {"mae_close", "cd_mid", "f1_mid"} and math.isfinite(mean["mae"])
+    assert "close MAE" in (out / "table.md").read_text()
+
+
+@pytest.mark.real
+@pytest.mark.parametrize("extra, code, message", [
+    ([], 2, "give --model"),
+    (["--model", "no_such_model"], 2, "neither a checkpoint file nor a registered model"),
+    (["--model", "bicubic", "--mc-samples", "2"], 1, "no dropout layer"),
+    (["--model", "bicubic", "--bins", "far:60:30"], 2, "edges"),
+])
+def test_errors_are_clear(two_scans, tmp_path, capsys, extra, code, message):
+    assert main(["evaluate", "--data", str(two_scans), "--limit", "1", "--out", str(tmp_path / "o"), *extra]) == code
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "o" / "summary.json").exists()
+
+
+def test_no_scans_is_an_error(tmp_path, capsys):
+    assert main(["evaluate", "--model", "nearest", "--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert "no scan files" in capsys.readouterr().err
+
+
+def test_table_marks_undefined_and_nan():
+    summary = {"bins": {"far": (30.0, 60.0)}, "dataset": "d", "n_frames": 2, "models": ["m"],
+               "sensor": {"name": "s"}, "factor": {"m": 4}, "range_window": [2.0, 80.0], "voxel_size": 0.1,
+               "mc_samples": 0, "flashsr_version": "0", "commit": "abc", "protocols": ["valid"],
+               "results": {"m": {"valid": {"mean": {"mae": 1.0, "cd_far": math.nan}, "n_undefined": {"cd_far": 2}}}}}
+    table = table_markdown(summary)
+    assert "| `m` | 1.0000 |" in table and "n/a" in table and "`m` cd_far: 2" in table

@@ -1,0 +1,133 @@
+"""Upsampler: measured data kept bit-exactly, ~4x the returns, batching, MC dropout, checkpoint loading."""
+import numpy as np
+import pytest
+import torch
+
+from flashsr.infer import Upsampler, official_family
+from flashsr.projection import project
+from flashsr.sensors import get_sensor
+
+SENSOR = get_sensor("kitti-tulip")
+
+
+def _rows_as_bytes(points: np.ndarray) -> set[bytes]:
+    return {row.tobytes() for row in np.ascontiguousarray(points, dtype=np.float32)}
+
+
+def _check_output(up: Upsampler, kept: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Input first and bit-exact; returns the predicted points, which must lie within 2-80 m."""
+    assert out.dtype == np.float32 and out.shape[1] == kept.shape[1]
+    assert out[:len(kept)].tobytes() == kept.tobytes()
+    assert _rows_as_bytes(kept) <= _rows_as_bytes(out)
+    new = out[len(kept):]
+    dist = np.linalg.norm(new[:, :3], axis=1)
+    assert ((dist > 1.99) & (dist < 80.01)).all()
+    assert (new[:, 3:] == 0).all()
+    return new
+
+
+def test_bicubic_drop_beams_gives_4x_returns_and_keeps_input(kitti_scan):
+    up = Upsampler.from_name("bicubic")
+    out = up.upsample(kitti_scan, drop_beams=4)
+    kept = up.keep_beams(kitti_scan, SENSOR, 4)
+    assert 0.2 * len(kitti_scan) < len(kept) < 0.3 * len(kitti_scan)
+    new = _check_output(up, kept, out)
+    # "4x" counts returns at the network's resolution: KITTI has ~1.8 points per 1024-column pixel, so the cloud
+    # grows by 3 predicted points per filled low-res pixel (~2.4x the raw points).
+    low_pixels = (project(kept, SENSOR.low_res(4)).range > 0).sum()
+    assert 3.5 < (low_pixels + len(new)) / low_pixels < 4.5
+    high_pixels = (project(kitti_scan, SENSOR).range > 0).sum()
+    assert 0.9 < (low_pixels + len(new)) / high_pixels < 1.15
+
+
+def test_low_res_input_equals_drop_beams_path(kitti_scan):
+    up = Upsampler.from_name("bilinear")
+    kept = up.keep_beams(kitti_scan, SENSOR, 4)
+    assert np.array_equal(up.upsample(kept), up.upsample(kitti_scan, drop_beams=4))
+
+
+def test_tiny_model_keeps_input_bit_exactly(kitti_scan):
+    up = Upsampler.from_name("flash_tiny")
+    out = up.upsample(kitti_scan, drop_beams=4)
+    _check_output(up, up.keep_beams(kitti_scan, SENSOR, 4), out)
+
+
+def test_upsample_image_copies_measured_rows_and_clips():
+    rng = np.random.default_rng(0)
+    low = rng.uniform(0.5, 120, (2, 16, 1024)).astype(np.float32)
+    low[:, 3, :100] = 0
+    up = Upsampler.from_name("tulip_tiny")
+    pred = up.upsample_image(low)
+    assert pred.shape == (2, 64, 1024) and pred.dtype == np.float32
+    assert np.array_equal(pred[:, ::4], low)
+    mask = np.ones(64, bool)
+    mask[::4] = False
+    other = pred[:, mask]
+    assert ((other == 0) | ((other >= 2) & (other <= 80))).all()
+    assert np.allclose(up.upsample_image(low[1]), pred[1], atol=1e-5)
+
+
+def test_batches_match_single_frames(kitti_scan):
+    up = Upsampler.from_name("bicubic")
+    frames = [kitti_scan, kitti_scan[::2], kitti_scan[1::3]]
+    batched = up.upsample_batch(frames, drop_beams=4, batch=2)
+    for frame, out in zip(frames, batched):
+        assert np.array_equal(out, up.upsample(frame, drop_beams=4))
+
+
+def test_mc_dropout_filters_uncertain_points_and_returns_std(kitti_scan):
+    up = Upsampler.from_name("lidarsr_tiny")
+    kept = up.keep_beams(kitti_scan, SENSOR, 4)
+    torch.manual_seed(0)
+    out = up.upsample(kept, mc_samples=4, max_rel_std=0.03, with_std=True)
+    assert out.shape[1] == kept.shape[1] + 1
+    assert out[:len(kept), :4].tobytes() == kept.tobytes() and (out[:len(kept), 4] == 0).all()
+    new = out[len(kept):]
+    assert (new[:, 4] <= 0.03 * np.linalg.norm(new[:, :3], axis=1) + 1e-3).all()
+    torch.manual_seed(0)
+    loose = up.upsample(kept, mc_samples=4, max_rel_std=1e9)
+    assert len(loose) >= len(out)
+
+
+def test_mc_dropout_needs_dropout_layers():
+    with pytest.raises(ValueError, match="dropout"):
+        Upsampler.from_name("bicubic").predict(np.ones((16, 1024), np.float32), mc_samples=2)
+
+
+def test_drop_beams_must_match_factor(kitti_scan):
+    with pytest.raises(ValueError, match="drop_beams=2"):
+        Upsampler.from_name("bicubic").upsample(kitti_scan, drop_beams=2)
+
+
+def test_official_family_from_keys():
+    flash_keys = ["encoder_layers.0.blocks.0.attn.freq_weight", "skip_connections.0.conv1x1.weight"]
+    assert official_family(flash_keys) == "flash"
+    assert official_family(["module.layers.0.blocks.0.norm1.weight", "skip_connection_layers.0.weight",
+                            "layers_up.0.blocks.0.norm1.weight"]) == "tulip"
+
+
+def test_from_checkpoint_official_pth(tmp_path):
+    from flashsr.models import create_model
+    from flashsr.models.official import export_official
+
+    model = create_model("tulip_tiny")
+    path = tmp_path / "tulip.pth"
+    torch.save({"model": export_official(model, "tulip"), "epoch": 1}, path)
+    with pytest.raises(ValueError):  # detected as official TULIP, but built as the full-size model
+        Upsampler.from_checkpoint(path)
+    up = Upsampler.from_checkpoint(path, family="tulip_tiny")
+    x = np.random.default_rng(0).uniform(2, 80, (16, 1024)).astype(np.float32)
+    assert np.array_equal(up.upsample_image(x), Upsampler(model).upsample_image(x))
+
+
+def test_from_checkpoint_safetensors(tmp_path):
+    checkpoint = pytest.importorskip("flashsr.train.checkpoint")
+    model = Upsampler.from_name("tulip_tiny").model
+    meta = {"model": "tulip_tiny", "model_kwargs": {}, "sensor": get_sensor("vlp16").to_dict(), "factor": 4,
+            "range_window": [2.0, 80.0]}
+    checkpoint.save_weights(tmp_path / "m.safetensors", model, meta)
+    up = Upsampler.load(tmp_path / "m.safetensors")
+    assert up.sensor.name == "vlp16" and up.factor == 4 and up.input_window == (2.0, 80.0)
+    x = np.random.default_rng(0).uniform(2, 80, (4, 1024)).astype(np.float32)
+    ref = Upsampler(model, sensor="vlp16", input_window=(2.0, 80.0))
+    assert np.array_equal(up.upsample_image(x), ref.upsample_image(x))

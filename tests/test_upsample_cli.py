@@ -1,0 +1,75 @@
+"""``flashsr upsample``: folders mirrored, corrupt files skipped and reported, inputs never overwritten."""
+import hashlib
+import shutil
+
+import numpy as np
+import pytest
+
+from flashsr.cli import main
+from flashsr.infer import Upsampler
+from flashsr.io import read_scan
+from flashsr.sensors import get_sensor
+
+DRIVE = "2011_09_26/2011_09_26_drive_0001_sync/velodyne_points/data"
+
+
+def _hashes(root):
+    return {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def scans(tmp_path, real_data):
+    """A KITTI-raw folder with two real scans, plus a truncated, an empty and a NaN-only file beside it."""
+    root = tmp_path / "in"
+    (root / DRIVE).mkdir(parents=True)
+    for i in range(2):
+        shutil.copy(real_data / "kitti-hdl64" / f"kitti_raw_seqA_000000000{i}.bin", root / DRIVE)
+    good = (root / DRIVE / "kitti_raw_seqA_0000000000.bin").read_bytes()
+    (root / "truncated.bin").write_bytes(good[:1001])
+    (root / "empty.bin").write_bytes(b"")
+    np.full((50, 4), np.nan, np.float32).tofile(root / "nan.bin")
+    return root
+
+
+def test_folder_with_corrupt_files(scans, tmp_path, capsys):
+    before = _hashes(scans)
+    out = tmp_path / "out"
+    rc = main(["upsample", str(scans), "-o", str(out), "--model", "bicubic", "--drop-beams", "4", "--batch", "2"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    for name in ("truncated.bin", "empty.bin", "nan.bin"):
+        assert f"skipped {scans / name}" in err
+    assert _hashes(scans) == before
+    written = sorted(p.relative_to(out) for p in out.rglob("*.bin"))
+    assert [str(p) for p in written] == [f"{DRIVE}/kitti_raw_seqA_000000000{i}.bin" for i in range(2)]
+    src = read_scan(scans / DRIVE / "kitti_raw_seqA_0000000000.bin")
+    kept = Upsampler.from_name("bicubic").keep_beams(src, get_sensor("kitti-tulip"), 4)
+    res = read_scan(out / written[0])
+    assert res[:len(kept)].tobytes() == kept.tobytes()  # measured points first, bit-exactly
+    assert 2 * len(kept) < len(res) < 3 * len(kept)  # 3 predicted per low-res pixel, ~1.8 input points per pixel
+
+
+def test_refuses_to_overwrite_inputs_or_outputs(scans, tmp_path, capsys):
+    before = _hashes(scans)
+    assert main(["upsample", str(scans), "-o", str(scans), "--model", "nearest"]) == 2
+    assert "would replace an input" in capsys.readouterr().err
+    assert _hashes(scans) == before
+    good = scans / DRIVE / "kitti_raw_seqA_0000000000.bin"
+    out = tmp_path / "out"
+    assert main(["upsample", str(good), "-o", str(out), "--model", "nearest", "--drop-beams", "4"]) == 0
+    first = _hashes(out)
+    assert main(["upsample", str(good), "-o", str(out), "--model", "nearest", "--drop-beams", "4"]) == 2
+    assert "--overwrite" in capsys.readouterr().err and _hashes(out) == first
+    assert main(["upsample", str(good), "-o", str(out), "--model", "nearest", "--drop-beams", "4",
+                 "--overwrite"]) == 0
+    assert _hashes(scans) == before
+
+
+def test_write_std_needs_mc_and_a_wide_format(scans, tmp_path, capsys):
+    good = scans / DRIVE / "kitti_raw_seqA_0000000000.bin"
+    assert main(["upsample", str(good), "-o", str(tmp_path / "o"), "--model", "lidarsr_tiny", "--write-std",
+                 "--mc-samples", "2"]) == 2
+    assert main(["upsample", str(good), "-o", str(tmp_path / "o"), "--model", "lidarsr_tiny", "--write-std",
+                 "--mc-samples", "2", "--format", "npy", "--drop-beams", "4"]) == 0
+    pts = np.load(tmp_path / "o" / "kitti_raw_seqA_0000000000.npy")
+    assert pts.shape[1] == 5 and (pts[:, 4] >= 0).all()
