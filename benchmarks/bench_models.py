@@ -1,0 +1,98 @@
+"""Parameters, FLOPs and CPU latency of the Swin U-Net models (TULIP, FLASH and their tiny configs).
+
+Latency: batch 1, eval, ``torch.inference_mode``, ``torch.set_num_threads(threads)``; every model is warmed up, then
+the models are run interleaved (one forward each per round) so that background load hits all of them alike; the
+median over rounds is reported. FLOPs: matmul/conv/attention FLOPs of one forward from
+``torch.utils.flop_counter.FlopCounterMode`` (2 per multiply-add).
+
+``--malloc keep`` tells glibc to keep freed memory (``mallopt`` M_MMAP_THRESHOLD / M_TRIM_THRESHOLD) instead of
+returning it to the OS after every frame: on this VM each returned page costs a page fault when it is touched
+again, ~10-40 ms per FLASH/TULIP frame. ``--malloc default`` measures the untouched process.
+
+    .venv/bin/python benchmarks/bench_models.py                      # full + tiny, 16x1024
+    .venv/bin/python benchmarks/bench_models.py --models tulip flash --rounds 15 --malloc keep
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import shlex
+import statistics
+import sys
+import time
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from flashsr.models import create_model
+
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+
+
+def keep_freed_memory() -> bool:
+    """Ask glibc to keep freed heap memory and serve large blocks from the heap; False if not glibc."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    return bool(libc.mallopt(M_MMAP_THRESHOLD, 1 << 30) and libc.mallopt(M_TRIM_THRESHOLD, (1 << 31) - 1))
+
+
+def count_flops(model: torch.nn.Module, x: torch.Tensor) -> int:
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        model(x)
+    return counter.get_total_flops()
+
+
+def latencies(models: dict[str, torch.nn.Module], x: torch.Tensor, rounds: int, warmup: int) -> dict[str, list[float]]:
+    """Seconds per forward for each model, models interleaved round by round."""
+    times: dict[str, list[float]] = {name: [] for name in models}
+    with torch.inference_mode():
+        for model in models.values():
+            for _ in range(warmup):
+                model(x)
+        for _ in range(rounds):
+            for name, model in models.items():
+                t0 = time.perf_counter()
+                model(x)
+                times[name].append(time.perf_counter() - t0)
+    return times
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--models", nargs="+", default=["tulip", "flash", "tulip_tiny", "flash_tiny"])
+    p.add_argument("--size", default="16x1024", help="input rows x columns")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--rounds", type=int, default=9, help="timed forwards per model (>= 7)")
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--malloc", choices=["keep", "default"], default="keep")
+    p.add_argument("--fft-backend", choices=["torch", "matmul"], default="torch", help="for the flash* models")
+    args = p.parse_args(argv)
+
+    malloc = "keep" if args.malloc == "keep" and keep_freed_memory() else "default"
+    torch.set_num_threads(args.threads)
+    rows, cols = (int(v) for v in args.size.lower().split("x"))
+    x = torch.randn(1, 1, rows, cols)
+    models = {}
+    for name in args.models:
+        kw = {"fft_backend": args.fft_backend} if name.startswith("flash") else {}
+        models[name] = create_model(name, **kw).eval()
+    flops = {name: count_flops(m, x) for name, m in models.items()}
+    times = latencies(models, x, args.rounds, args.warmup)
+
+    print(f"input 1x1x{rows}x{cols}, {args.threads} threads, {args.rounds} rounds interleaved, malloc={malloc}, "
+          f"torch {torch.__version__}")
+    print(f"{'model':<14}{'params':>12}{'GFLOP':>9}{'median ms':>11}{'min ms':>9}{'GFLOP/s':>9}")
+    for name in models:
+        med, best = statistics.median(times[name]), min(times[name])
+        n = sum(q.numel() for q in models[name].parameters())
+        print(f"{name:<14}{n:>12,}{flops[name] / 1e9:>9.2f}{med * 1e3:>11.1f}{best * 1e3:>9.1f}"
+              f"{flops[name] / 1e9 / med:>9.0f}")
+    if "tulip" in times and "flash" in times:
+        print(f"FLASH/TULIP median ratio: {statistics.median(times['flash']) / statistics.median(times['tulip']):.3f}")
+    print("rerun:", shlex.join([".venv/bin/python", "benchmarks/bench_models.py", *(argv or sys.argv[1:])]))
+
+
+if __name__ == "__main__":
+    main()
