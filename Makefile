@@ -23,7 +23,12 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
-	$(PY) benchmarks/run_all.py
+	$(PY) benchmarks/bench_projection.py
+	$(PY) benchmarks/bench_metrics.py
+	$(PY) benchmarks/bench_simulate.py
+	$(PY) benchmarks/bench_models.py
+	$(PY) benchmarks/bench_train.py
+	$(VENV)/bin/flashsr benchmark --models flash,tulip --mc-samples 20 --threads 2
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
