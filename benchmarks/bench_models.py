@@ -15,7 +15,6 @@ again, ~10-40 ms per FLASH/TULIP frame. ``--malloc default`` measures the untouc
 from __future__ import annotations
 
 import argparse
-import ctypes
 import shlex
 import statistics
 import sys
@@ -24,19 +23,8 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from flashsr.bench import keep_freed_memory
 from flashsr.models import create_model
-
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
-
-
-def keep_freed_memory() -> bool:
-    """Ask glibc to keep freed heap memory and serve large blocks from the heap; False if not glibc."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return False
-    return bool(libc.mallopt(M_MMAP_THRESHOLD, 1 << 30) and libc.mallopt(M_TRIM_THRESHOLD, (1 << 31) - 1))
-
 
 def count_flops(model: torch.nn.Module, x: torch.Tensor) -> int:
     with torch.inference_mode(), FlopCounterMode(display=False) as counter:

@@ -104,6 +104,23 @@ def _status_kb(key: str) -> int:
     raise KeyError(key)
 
 
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+
+
+def keep_freed_memory() -> bool:
+    """Ask glibc to keep freed heap memory and serve large blocks from the heap; False where that is not glibc.
+
+    By default glibc hands large freed blocks back to the OS and every frame pays page faults to get them again
+    (~10-40 ms per FLASH/TULIP frame on a 2-core VM, more for MC-dropout batches). Keeping them is what a
+    long-running CPU inference process wants; the cost is that the process stays at its peak memory.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    return bool(libc.mallopt(M_MMAP_THRESHOLD, 1 << 30) and libc.mallopt(M_TRIM_THRESHOLD, (1 << 31) - 1))
+
+
 def _release_free_heap() -> None:
     """Return freed heap memory to the OS (glibc ``malloc_trim``), so that a call's allocations show in the RSS."""
     try:
@@ -274,8 +291,15 @@ def format_report(stats: list[dict[str, Any]], modes: list[str], machine: dict[s
 
 def benchmark(models: list[str], modes: list[str], *, device: str = "cpu", batch: int = 1, height: int = 16,
               width: int = 1024, repeats: int = 20, warmup: int = 2, mc_samples: int = 20, mc_batch: int = 8,
-              mc_dropout: float = 0.1, threads: int | None = None) -> dict[str, Any]:
-    """Run the benchmark; returns ``{"machine", "config", "results", "ratios"}`` (what ``--json`` writes)."""
+              mc_dropout: float = 0.1, threads: int | None = None, malloc: str = "keep") -> dict[str, Any]:
+    """Run the benchmark; returns ``{"machine", "config", "results", "ratios"}`` (what ``--json`` writes).
+
+    ``malloc="keep"`` applies :func:`keep_freed_memory` on CPU first (recorded in ``config["malloc"]``).
+    """
+    if malloc not in ("keep", "default"):
+        raise ValueError(f"malloc must be 'keep' or 'default', got {malloc!r}")
+    if malloc == "keep" and (device != "cpu" or not keep_freed_memory()):
+        malloc = "default"
     config = dict(locals())
     bad = sorted(set(modes) - set(MODES)) + sorted(set(models) - set(list_models()))
     if bad:
@@ -304,6 +328,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mc-batch", type=int, default=8, help="MC passes per forward")
     p.add_argument("--mc-dropout", type=float, default=0.1, help="dropout rate of the models in the +MC rows")
     p.add_argument("--threads", type=int, default=None, help="torch and onnxruntime intra-op threads")
+    p.add_argument("--malloc", choices=["keep", "default"], default="keep",
+                   help="CPU: keep freed heap memory (glibc mallopt; see keep_freed_memory) or leave glibc's default")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
 
 
@@ -313,11 +339,12 @@ def run(args: argparse.Namespace) -> int:
         result = benchmark([m for m in args.models.split(",") if m], modes, device=args.device,
                            batch=args.batch, height=args.height, width=args.width, repeats=args.repeats,
                            warmup=args.warmup, mc_samples=args.mc_samples, mc_batch=args.mc_batch,
-                           mc_dropout=args.mc_dropout, threads=args.threads)
+                           mc_dropout=args.mc_dropout, threads=args.threads, malloc=args.malloc)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(format_report(result["results"], modes, result["machine"]))
+    print(f"malloc: {result['config']['malloc']}")
     if args.json:
         write_text_atomic(args.json, json.dumps(result, indent=1))
         print(f"wrote {args.json}")
