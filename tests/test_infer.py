@@ -131,3 +131,19 @@ def test_from_checkpoint_safetensors(tmp_path):
     x = np.random.default_rng(0).uniform(2, 80, (4, 1024)).astype(np.float32)
     ref = Upsampler(model, sensor="vlp16", input_window=(2.0, 80.0))
     assert np.array_equal(up.upsample_image(x), ref.upsample_image(x))
+
+
+@pytest.mark.real
+def test_native_azimuth_resolution_gives_about_four_times_the_points(real_data):
+    """At 1024 columns a KITTI ring has ~2 returns per pixel, so the cloud grows ~2.4x; with an image as wide as the
+    HDL-64E's ~2000 azimuth steps (2048 columns) a 4x model gives about 4x the input points (measured 3.71x)."""
+    import dataclasses  # noqa: PLC0415
+
+
+    pts = np.fromfile(real_data / "kitti-hdl64" / "kitti_raw_seqA_0000000000.bin", np.float32).reshape(-1, 4)
+    wide = dataclasses.replace(get_sensor("kitti-tulip"), name="kitti-tulip-2048", width=2048)
+    up = Upsampler.load("bicubic", sensor=wide.to_dict())
+    kept = up.keep_beams(pts, wide, 4)
+    out = up.upsample(pts, drop_beams=4)
+    assert 3.4 < len(out) / len(kept) < 4.5
+    assert np.array_equal(out[: len(kept)], kept)  # the measured points come first, bit-exactly
