@@ -137,7 +137,7 @@ def test_from_checkpoint_safetensors(tmp_path):
 def test_native_azimuth_resolution_gives_about_four_times_the_points(real_data):
     """At 1024 columns a KITTI ring has ~2 returns per pixel, so the cloud grows ~2.4x; with an image as wide as the
     HDL-64E's ~2000 azimuth steps (2048 columns) a 4x model gives about 4x the input points (measured 3.71x)."""
-    import dataclasses  # noqa: PLC0415
+    import dataclasses
 
 
     pts = np.fromfile(real_data / "kitti-hdl64" / "kitti_raw_seqA_0000000000.bin", np.float32).reshape(-1, 4)
