@@ -122,7 +122,10 @@ def _markdown(header: list[str], body: list[list[str]]) -> list[str]:
 
 
 def table_markdown(summary: dict) -> str:
-    """The paper's tables for every protocol of ``summary`` (see :func:`run`), with a provenance header."""
+    """The paper's tables for every protocol of ``summary`` (see :func:`run`), with a provenance header.
+
+    Rows name a checkpoint by its file name; the header lists every model as given (full paths).
+    """
     bins = list(summary["bins"])
     factors = set(summary["factor"].values())
     factors = factors.pop() if len(factors) == 1 else ", ".join(f"{f} (`{m}`)" for m, f in summary["factor"].items())
@@ -141,7 +144,7 @@ def table_markdown(summary: dict) -> str:
         mean = {m: r["mean"] for m, r in results.items()}
 
         def rows(metrics: list[str]) -> list[list[str]]:
-            return [[f"`{m}`"] + [_number(mean[m].get(k)) for k in metrics] for m in summary["models"]]
+            return [[f"`{Path(m).name}`"] + [_number(mean[m].get(k)) for k in metrics] for m in summary["models"]]
 
         overall = ["mae", "cd", "iou", "f1"]
         binned = [metric_name(k, b) for b in bins for k in overall]
