@@ -30,8 +30,7 @@ from flashsr.data import find_scans, load_range_image
 from flashsr.infer import Upsampler
 from flashsr.io import write_text_atomic
 from flashsr.metrics import DEFAULT_BINS, PROTOCOLS, RANGE_WINDOW, aggregate, check_bins, evaluate_frame, metric_name
-from flashsr.models.mc_dropout import mc_filter, mc_predict
-from flashsr.projection import clip_range, downsample, from_network, to_network
+from flashsr.projection import downsample
 from flashsr.sensors import Sensor
 
 def _bin(text: str) -> tuple[str, tuple[float, float]]:
@@ -62,22 +61,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="cpu, cuda, cuda:N (metrics run there too)")
 
 
-@torch.no_grad()
 def predict(upsampler: Upsampler, gt: torch.Tensor, mc_samples: int = 0) -> torch.Tensor:
     """Raw prediction ``(H, W)`` metres from the measured rows of ``gt`` ``(H, W)`` metres (on the model's
     device): no 2-80 m window and no copy-back of measured rows, since the protocol applies both after MAE."""
     low = downsample(gt, upsampler.factor, upsampler.offset)
-    if upsampler.input_window is not None:
-        low = clip_range(low, *upsampler.input_window)
-    x = to_network(low)[None, None]
-    if mc_samples:
-        pred = mc_filter(*mc_predict(upsampler.model, x, samples=mc_samples, transform=from_network))
-    else:
-        pred = from_network(upsampler.model(x))
-    if tuple(pred.shape[-2:]) != tuple(gt.shape):
-        raise ValueError(f"model returned {tuple(pred.shape[-2:])} for input {tuple(low.shape)}, "
-                         f"expected {tuple(gt.shape)}")
-    return pred[0, 0].float()
+    return upsampler.predict_raw(low[None], mc_samples=mc_samples)[0][0]
 
 
 def git_commit() -> str:

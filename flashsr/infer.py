@@ -148,32 +148,47 @@ class Upsampler:
         dtype = torch.float16 if self.device.type == "cuda" else torch.bfloat16
         return torch.autocast(self.device.type, dtype=dtype, enabled=self.amp)
 
-    def predict(self, low_m: np.ndarray, *, mc_samples: int = 0, max_rel_std: float = 0.03,
-                mc_batch: int = 8) -> Prediction:
-        """Up-sample ``(B, h, W)`` (or ``(h, W)``) low-res range images in metres; see :class:`Prediction`.
+    def predict_raw(self, low_m: torch.Tensor, *, mc_samples: int = 0, max_rel_std: float = 0.03,
+                    mc_batch: int = 8) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The model's own prediction: ``(B, h, W)`` metres tensor -> ``(B, H, W)`` float32 metres on the model's
+        device, with no valid-range window and no copy-back of measured rows (what the evaluation protocols
+        need), plus the MC std ``(B, H, W)`` metres (None without MC).
 
         ``mc_samples > 0`` switches to MC dropout (``mc_batch`` passes per forward) and the LiDAR-SR filter.
         """
-        low = np.asarray(low_m, dtype=np.float32)
-        low = low[None] if low.ndim == 2 else low
-        if low.ndim != 3:
-            raise ValueError(f"expected (h, W) or (B, h, W) range images, got shape {low.shape}")
-        net_in = low if self.input_window is None else clip_range(low, *self.input_window)
-        x = to_network(torch.from_numpy(net_in)).to(self.device)[:, None]
+        net_in = low_m if self.input_window is None else clip_range(low_m, *self.input_window)
+        x = to_network(net_in.to(self.device, torch.float32))[:, None]
         std = None
         with torch.inference_mode(), self._autocast():
             if mc_samples:
                 mean, std = mc_predict(self.model, x, samples=mc_samples, batch=mc_batch,
                                        transform=lambda y: from_network(y.float()))
-                pred = mc_filter(mean, std, max_rel_std)
+                pred, std = mc_filter(mean, std, max_rel_std), std[:, 0].float()
             else:
                 pred = from_network(self.model(x).float())
-        pred = clip_range(pred[:, 0], *self.valid_range).cpu().numpy()
-        if pred.shape[1] != low.shape[1] * self.factor:
-            raise ValueError(f"model returned {pred.shape[1]} rows for {low.shape[1]}, expected factor {self.factor}")
+        h, w = low_m.shape[-2:]
+        if tuple(pred.shape[-2:]) != (h * self.factor, w):
+            raise ValueError(f"model returned {tuple(pred.shape[-2:])} for input {(h, w)}, expected "
+                             f"{(h * self.factor, w)} (factor {self.factor})")
+        return pred[:, 0].float(), std
+
+    def predict(self, low_m: np.ndarray, *, mc_samples: int = 0, max_rel_std: float = 0.03,
+                mc_batch: int = 8) -> Prediction:
+        """Up-sample ``(B, h, W)`` (or ``(h, W)``) low-res range images in metres; see :class:`Prediction`.
+
+        The raw prediction (:meth:`predict_raw`) is kept within ``valid_range`` and the measured rows are copied
+        back exactly.
+        """
+        low = np.asarray(low_m, dtype=np.float32)
+        low = low[None] if low.ndim == 2 else low
+        if low.ndim != 3:
+            raise ValueError(f"expected (h, W) or (B, h, W) range images, got shape {low.shape}")
+        pred, std = self.predict_raw(torch.from_numpy(low), mc_samples=mc_samples, max_rel_std=max_rel_std,
+                                     mc_batch=mc_batch)
+        pred = clip_range(pred, *self.valid_range).cpu().numpy()
         pred[:, self.offset::self.factor] = low
         if std is not None:
-            std = std[:, 0].float().cpu().numpy()
+            std = std.cpu().numpy()
             std[:, self.offset::self.factor] = 0.0
         return Prediction(pred, std)
 
