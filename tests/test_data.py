@@ -8,6 +8,7 @@ from flashsr.cli import main
 from flashsr.data import Augment, RangePairDataset, check_disjoint, find_scans, group_of, read_split, split_dataset
 from flashsr.data.prepare import prepare
 from flashsr.data.split import split_groups
+from flashsr.io import ScanFileError
 from flashsr.projection import from_network, project
 from flashsr.sensors import get_sensor
 
@@ -122,3 +123,15 @@ def test_split_cli(kitti_tree, tmp_path, capsys):
     assert main(["split", str(kitti_tree), "--out", str(tmp_path / "s"), "--seed", "4",
                  "--fractions", "0.5", "0.25", "0.25"]) == 0
     assert "train: 2 group(s)" in capsys.readouterr().out
+
+
+def test_dataset_cache_reads_each_frame_once(kitti_tree, tmp_path):
+    src = find_scans(kitti_tree)[0]
+    f = tmp_path / "one.bin"
+    f.write_bytes(src.read_bytes())
+    cached = RangePairDataset([f], S, cache=True)
+    first = cached[0][1].clone()
+    f.unlink()  # a second read would fail now
+    assert torch.equal(cached[0][1], first)
+    with pytest.raises(ScanFileError, match="no such file"):
+        RangePairDataset([f], S)[0]

@@ -64,12 +64,14 @@ class RangePairDataset(Dataset):
     Item ``i`` is ``(low, high)``: ``high`` is ``(1, H, W)`` float32 ``log1p(r / 80)`` of frame ``i`` (pixels
     outside ``range_window`` metres set to 0, empty), ``low`` is ``(1, H / factor, W)`` rows ``offset::factor``
     of it. With ``augment``, each item draws its augmentation from a generator seeded by ``(seed, epoch, i)``, so
-    a run is reproducible and resumable (call :meth:`set_epoch`).
+    a run is reproducible and resumable (call :meth:`set_epoch`). With ``cache``, each frame's windowed image
+    is kept in memory after its first read (augmentation still runs per item on a copy); use it with
+    ``num_workers=0``, since worker processes do not share the cache.
     """
 
     def __init__(self, files: Sequence["str | Path"], sensor: Sensor, *, factor: int = 4, offset: int = 0,
                  augment: Augment | None = None, range_window: tuple[float, float] | None = None,
-                 seed: int = 0, columns: int | None = None):
+                 seed: int = 0, columns: int | None = None, cache: bool = False):
         if not files:
             raise ValueError("RangePairDataset needs at least one file")
         if sensor.beams % factor:
@@ -78,6 +80,7 @@ class RangePairDataset(Dataset):
         self.sensor, self.factor, self.offset = sensor, factor, offset
         self.augment, self.range_window, self.seed, self.columns = augment, range_window, seed, columns
         self.epoch = 0
+        self._cache: dict[int, np.ndarray] | None = {} if cache else None
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -87,9 +90,13 @@ class RangePairDataset(Dataset):
 
     def range_image(self, i: int) -> np.ndarray:
         """Frame ``i`` in metres, ``(H, W)``, windowed but not augmented."""
+        if self._cache is not None and i in self._cache:
+            return self._cache[i]
         image = load_range_image(self.files[i], self.sensor, columns=self.columns)
         if self.range_window is not None:
             image = clip_range(image, *self.range_window)
+        if self._cache is not None:
+            self._cache[i] = image
         return image
 
     def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -24,7 +24,6 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from safetensors.torch import load_file
 from torch import nn
@@ -142,20 +141,6 @@ def split_files(cfg: DataConfig, out: Path, info: DistInfo) -> tuple[list[Path],
     return read_split(out / "split" / "train.txt"), read_split(out / "split" / "val.txt")
 
 
-class CachedPairs(RangePairDataset):
-    """:class:`RangePairDataset` that keeps each frame's windowed range image after its first read (``data.cache``;
-    augmentation still runs per item and returns new arrays)."""
-
-    def __init__(self, *args: Any, **kwargs: Any):
-        super().__init__(*args, **kwargs)
-        self._images: dict[int, np.ndarray] = {}
-
-    def range_image(self, i: int) -> np.ndarray:
-        if i not in self._images:
-            self._images[i] = super().range_image(i)
-        return self._images[i]
-
-
 def build_data(cfg: Config, out: Path, info: DistInfo) -> tuple[DataLoader, DataLoader, DistributedSampler]:
     """``(train_loader, val_loader, train_sampler)``; validation frames are sharded over ranks, not augmented."""
     d, sensor = cfg.data, get_sensor(cfg.data.sensor)
@@ -163,10 +148,9 @@ def build_data(cfg: Config, out: Path, info: DistInfo) -> tuple[DataLoader, Data
     val_files = val_files[: d.val_frames]
     if len(val_files) < info.world:
         raise TrainingError(f"{len(val_files)} validation frame(s) for {info.world} processes; need one each")
-    pairs = CachedPairs if d.cache else RangePairDataset
-    common = dict(sensor=sensor, factor=d.factor, range_window=d.range_window, seed=cfg.train.seed)
-    train_ds = pairs(train_files, augment=Augment(**dataclasses.asdict(d.augment)), **common)
-    val_ds = Subset(pairs(val_files, **common), range(info.rank, len(val_files), info.world))
+    common = dict(sensor=sensor, factor=d.factor, range_window=d.range_window, seed=cfg.train.seed, cache=d.cache)
+    train_ds = RangePairDataset(train_files, augment=Augment(**dataclasses.asdict(d.augment)), **common)
+    val_ds = Subset(RangePairDataset(val_files, **common), range(info.rank, len(val_files), info.world))
     sampler = DistributedSampler(train_ds, num_replicas=info.world, rank=info.rank, shuffle=True,
                                  seed=cfg.train.seed, drop_last=True)
     # Workers are not persistent: each epoch's workers get the dataset with the current epoch (set_epoch).
