@@ -209,8 +209,13 @@ def _read_pcd(path: Path) -> np.ndarray:
     return _pick_xyzi(path, flat, table)
 
 
+def _field_names(columns: int) -> list[str]:
+    """Names of the columns flashsr writes: x, y, z, intensity, extra0, extra1, ..."""
+    return ["x", "y", "z", "intensity"][:columns] + [f"extra{i}" for i in range(columns - 4)]
+
+
 def _write_pcd(f, points: np.ndarray) -> None:
-    names = ["x", "y", "z", "intensity"][: points.shape[1]] + [f"extra{i}" for i in range(points.shape[1] - 4)]
+    names = _field_names(points.shape[1])
     c = len(names)
     header = ("# .PCD v0.7 - written by flashsr\nVERSION 0.7\n"
               f"FIELDS {' '.join(names)}\nSIZE {' '.join(['4'] * c)}\nTYPE {' '.join(['F'] * c)}\n"
@@ -280,7 +285,7 @@ def _read_ply(path: Path) -> np.ndarray:
 
 
 def _write_ply(f, points: np.ndarray) -> None:
-    names = ["x", "y", "z", "intensity"][: points.shape[1]] + [f"extra{i}" for i in range(points.shape[1] - 4)]
+    names = _field_names(points.shape[1])
     header = "ply\nformat binary_little_endian 1.0\ncomment written by flashsr\n" \
              f"element vertex {len(points)}\n" + "".join(f"property float {n}\n" for n in names) + "end_header\n"
     f.write(header.encode("ascii"))
