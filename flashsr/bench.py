@@ -244,10 +244,14 @@ def run_rows(rows: list[Row], device: torch.device, *, repeats: int, warmup: int
 # --- report --------------------------------------------------------------------------------------------------
 
 def ratios(stats: list[dict[str, Any]]) -> dict[str, float]:
-    """FLASH/TULIP per mode (``flash*`` vs ``tulip*`` with the same suffix) and TULIP+MC(N)/FLASH (eager)."""
+    """FLASH/TULIP per mode (``flash*`` vs ``tulip*`` with the same suffix), TULIP+MC(N)/FLASH (eager) and, for
+    every ``X+MC(N)`` row, its cost in plain passes ``X+MC(N)/X`` (eager)."""
     t = {(s["label"], s["mode"]): s["time_per_frame_s"] for s in stats if "time_per_frame_s" in s}
     out = {}
     for (label, mode), value in t.items():
+        base = label.split("+MC(")[0]
+        if base != label and (base, mode) in t:
+            out[f"{label}/{base} [{mode}]"] = value / t[(base, mode)]
         if label.startswith("flash") and "+" not in label:
             tulip = "tulip" + label[len("flash"):]
             if (tulip, mode) in t:

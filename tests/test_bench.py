@@ -19,7 +19,7 @@ def test_benchmark_tiny_models(tmp_path, capsys):
     header = next(line for line in text.splitlines() if line.startswith("Method"))
     assert [cell.strip() for cell in header.split("|")] == ["Method", "eager", "onnx"]  # ORT next to PyTorch
     assert "flash_tiny/tulip_tiny [eager] = " in text and "flash_tiny/tulip_tiny [onnx] = " in text
-    assert "tulip_tiny+MC(2)/flash_tiny [eager] = " in text
+    assert "tulip_tiny+MC(2)/flash_tiny [eager] = " in text and "flash_tiny+MC(2)/flash_tiny [eager] = " in text
     data = json.loads(out.read_text())
     assert {"cpu", "torch", "threads", "device_name"} <= set(data["machine"]) and data["machine"]["threads"] == 1
     rows = {(r["label"], r["mode"]): r for r in data["results"]}
@@ -43,6 +43,8 @@ def test_ratios():
     r = ratios(stats)
     assert r["flash/tulip [eager]"] == pytest.approx(0.18 / 0.14)
     assert r["tulip+MC(20)/flash [eager]"] == pytest.approx(1.4 / 0.18)
+    assert r["tulip+MC(20)/tulip [eager]"] == pytest.approx(10.0)  # the cost of MC(20) in plain passes
+    assert len(r) == 3
 
 
 @pytest.mark.slow

@@ -64,6 +64,30 @@ def to_pair(value: int | tuple[int, int] | list[int]) -> Pair:
     return (int(a), int(b))
 
 
+class Dropout(nn.Dropout):
+    """``nn.Dropout`` with a cheaper mask on CPU, the dropout of every model here (MC sampling runs it a lot).
+
+    ``bernoulli_`` draws one number from torch's CPU generator per element; here one 64-bit draw gives the 16-bit
+    uniforms of four elements and an element is dropped when its uniform is below ``round(p * 2**16)``, so the
+    rate is ``p`` rounded to a multiple of 2**-16 (the kept values are scaled by the exact ``1 / (1 - rate)``).
+    About 3x faster on contiguous tensors (benchmarks/README.md); same seeding (``torch.manual_seed``), same
+    behaviour in eval (identity). CUDA tensors, ``torch.compile`` graphs and ``inplace=True`` use
+    ``F.dropout``'s own kernel. A subclass of ``nn.Dropout``: MC dropout finds it as it finds any dropout.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0 or self.inplace or x.device.type != "cpu" \
+                or torch.compiler.is_compiling():
+            return super().forward(x)
+        threshold = round(self.p * 65536)
+        n = x.numel()
+        words = torch.randint(-2**63, 2**63 - 1, ((n + 3) // 4,), dtype=torch.int64, device=x.device)
+        uniform = words.view(torch.int16)[:n]  # uniform on [-2**15, 2**15)
+        dense = x.is_contiguous() or (x.ndim == 4 and x.is_contiguous(memory_format=torch.channels_last))
+        uniform = uniform.as_strided(x.shape, x.stride()) if dense else uniform.view(x.shape)
+        return torch.where(uniform >= threshold - 32768, x * (65536 / (65536 - threshold)), 0.0)
+
+
 class DropPath(nn.Module):
     """Stochastic depth per sample: zero the whole residual branch with probability ``p`` in training, else scale by
     ``1/(1-p)``. Identity in eval (MC dropout does not touch it; it is not an ``nn.Dropout``)."""
@@ -84,18 +108,15 @@ class DropPath(nn.Module):
 
 
 class Mlp(nn.Module):
-    """``fc1 -> GELU -> Dropout(hidden_drop) -> fc2 -> Dropout(drop)`` on the last dim ``(..., C) -> (..., C)``.
+    """``fc1 -> GELU -> Dropout(drop) -> fc2 -> Dropout(drop)`` on the last dim ``(..., C) -> (..., C)``."""
 
-    ``hidden_drop`` defaults to ``drop`` (the official layout); the U-Net passes the combined official + MC rate.
-    """
-
-    def __init__(self, in_features: int, hidden_features: int, drop: float = 0.0, hidden_drop: float | None = None):
+    def __init__(self, in_features: int, hidden_features: int, drop: float = 0.0):
         super().__init__()
         self.fc1 = nn.Linear(in_features, hidden_features)
         self.act = nn.GELU()
-        self.drop1 = nn.Dropout(drop if hidden_drop is None else hidden_drop)
+        self.drop1 = Dropout(drop)
         self.fc2 = nn.Linear(hidden_features, in_features)
-        self.drop2 = nn.Dropout(drop)
+        self.drop2 = Dropout(drop)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.drop2(self.fc2(self.drop1(self.act(self.fc1(x)))))
@@ -205,7 +226,7 @@ class WindowAttention(nn.Module):
         self.qkv = nn.Linear(dim, 3 * dim, bias=qkv_bias)
         self.attn_drop = float(attn_drop)
         self.proj = nn.Linear(dim, dim)
-        self.proj_drop = nn.Dropout(proj_drop)
+        self.proj_drop = Dropout(proj_drop)
         self._bias_cache: dict[tuple, torch.Tensor] = {}
 
     def relative_bias(self, window: Pair | None = None) -> torch.Tensor:
@@ -277,13 +298,13 @@ class SwinBlock(nn.Module):
         x = x + DropPath(mlp(norm2(x)))
 
     ``attn_layer`` builds a :class:`WindowAttention` (sub)class with its constructor signature, e.g. FLASH's
-    frequency-aware attention (or a ``functools.partial`` of one). ``hidden_drop`` is the MLP's hidden dropout (default ``drop``).
+    frequency-aware attention (or a ``functools.partial`` of one).
     """
 
     def __init__(self, dim: int, num_heads: int, window_size: Pair, shift_size: Pair = (0, 0),
                  mlp_ratio: float = 4.0, qkv_bias: bool = True, drop: float = 0.0, attn_drop: float = 0.0,
                  drop_path: float = 0.0, norm_layer: NormLayer = nn.LayerNorm,
-                 attn_layer: Callable[..., WindowAttention] = WindowAttention, hidden_drop: float | None = None):
+                 attn_layer: Callable[..., WindowAttention] = WindowAttention):
         super().__init__()
         self.shift_size = to_pair(shift_size)
         self.norm1 = norm_layer(dim)
@@ -291,7 +312,7 @@ class SwinBlock(nn.Module):
                                proj_drop=drop)
         self.drop_path = DropPath(drop_path)
         self.norm2 = norm_layer(dim)
-        self.mlp = Mlp(dim, int(dim * mlp_ratio), drop=drop, hidden_drop=hidden_drop)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio), drop=drop)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x + self.drop_path(self.attn.forward_map(self.norm1(x), self.shift_size))

@@ -4,8 +4,9 @@
 filters, BN, ReLU) first bring the image to full height; a U-Net with ``levels`` average-pool stages (widths
 ``base * 2**k``; the paper: base 64, levels 4, i.e. 64/128/256/512 and a 1024 bottleneck) then refines it, and a
 1x1 conv + ReLU gives the range. Every pooling step is followed by ``Dropout(dropout)``, every decoder concat too
-(paper: 0.25); they are ordinary ``nn.Dropout`` modules, off in ``eval()`` and switched on alone by
-``flashsr.models.mc_dropout.mc_predict``. Convs use zero padding, as in the paper. Activations after the head
+(paper: 0.25); they are :class:`~flashsr.models.layers.Dropout` modules (an ``nn.Dropout``), off in ``eval()``
+and switched on alone by ``flashsr.models.mc_dropout.mc_predict``, which runs the part before the first dropout
+once per frame (:meth:`LiDARSR.forward_features`). Convs use zero padding, as in the paper. Activations after the head
 are kept channels-last (oneDNN convs with few channels run 2-4x faster so on CPU); weights stay contiguous.
 """
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from flashsr.models.layers import Dropout
 from flashsr.models.registry import register_model
 
 
@@ -31,7 +33,7 @@ class LiDARSR(nn.Module):
         upscale: vertical factor, a power of two (2, 4, 8).
         base: filters of the head and the first U-Net level; level k has ``base * 2**k``.
         levels: number of 2x2 average-pool stages (the last one leads to the bottleneck).
-        dropout: rate of every ``nn.Dropout`` (after each pool and each decoder concat).
+        dropout: rate of every dropout (after each pool and each decoder concat).
     """
 
     learned = True
@@ -52,23 +54,31 @@ class LiDARSR(nn.Module):
         widths = [base * 2**k for k in range(levels + 1)]
         self.enc0 = conv_block(base, widths[0])
         self.down = nn.ModuleList(
-            nn.Sequential(nn.AvgPool2d(2), nn.Dropout(dropout), conv_block(widths[k], widths[k + 1]))
+            nn.Sequential(nn.AvgPool2d(2), Dropout(dropout), conv_block(widths[k], widths[k + 1]))
             for k in range(levels)
         )
         self.up = nn.ModuleList(nn.ConvTranspose2d(widths[k + 1], widths[k], 2, stride=2) for k in range(levels))
         self.dec = nn.ModuleList(
-            nn.Sequential(nn.Dropout(dropout), conv_block(2 * widths[k], widths[k])) for k in range(levels)
+            nn.Sequential(Dropout(dropout), conv_block(2 * widths[k], widths[k])) for k in range(levels)
         )
         self.out = nn.Sequential(nn.Conv2d(widths[0], 1, 1), nn.ReLU())
 
     def forward(self, x: Tensor) -> Tensor:
         """``x``: ``(B, 1, H, W)`` network-space ranges -> ``(B, 1, upscale*H, W)``."""
+        return self.forward_head(*self.forward_features(x))
+
+    def forward_features(self, x: Tensor) -> tuple[Tensor]:
+        """The part before the first dropout (transposed convs, first conv block): ``((B, base, upscale*H, W),)``."""
         m = 2**self.levels
         if x.ndim != 4 or x.shape[1] != 1 or (x.shape[2] * self.upscale) % m or x.shape[3] % m:
             raise ValueError(
                 f"LiDAR-SR needs (B, 1, H, W) with H*{self.upscale} and W divisible by {m}, got {tuple(x.shape)}"
             )
-        skips = [self.enc0(self.head(x).contiguous(memory_format=torch.channels_last))]
+        return (self.enc0(self.head(x).contiguous(memory_format=torch.channels_last)),)
+
+    def forward_head(self, top: Tensor) -> Tensor:
+        """The rest of the U-Net, from :meth:`forward_features`' output to ``(B, 1, upscale*H, W)``."""
+        skips = [top]
         for down in self.down:
             skips.append(down(skips[-1]))
         y = skips.pop()

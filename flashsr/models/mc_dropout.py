@@ -3,10 +3,17 @@
 ``mc_predict`` puts the model in ``eval()`` (BatchNorm uses running statistics, DropPath/stochastic depth is off)
 and switches ON only ``nn.Dropout*`` modules with ``p > 0``, so the samples really differ (TULIP's released MC
 dropout had every rate at 0 and silently returned 50 identical passes; here that is an error).
+
+Split forward: a model whose ``forward(x)`` is ``forward_head(*forward_features(x))`` (every learned model here)
+has its deterministic front computed once per frame and only ``forward_head`` repeated per sample, provided no
+active dropout layer runs inside ``forward_features`` (checked at every call with hooks; otherwise every pass runs
+the whole model). The samples are the same as those of whole-model passes: with the same seed the dropout masks
+are drawn in the same order, so the results agree to float rounding (tested). This is what keeps MC(20) of
+TULIP/FLASH near 10 plain passes on a CPU instead of 40 (benchmarks/README.md).
 """
 from __future__ import annotations
 
-from typing import Callable
+from typing import Any, Callable, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -15,6 +22,27 @@ from torch import Tensor, nn
 def dropout_layers(model: nn.Module) -> list[nn.Module]:
     """All ``nn.Dropout``, ``Dropout1d/2d/3d``, ``AlphaDropout``, ``FeatureAlphaDropout`` modules with ``p > 0``."""
     return [m for m in model.modules() if isinstance(m, nn.modules.dropout._DropoutNd) and m.p > 0]
+
+
+def deterministic_features(model: nn.Module, x: Tensor, active: Sequence[nn.Module]) -> tuple[Any, ...] | None:
+    """``model.forward_features(x)`` if the model has one and no layer of ``active`` ran in it, else ``None``."""
+    features = getattr(model, "forward_features", None)
+    if features is None or not callable(getattr(model, "forward_head", None)):
+        return None
+    ran: list[nn.Module] = []
+    hooks = [m.register_forward_pre_hook(lambda m, args: ran.append(m)) for m in active]
+    try:
+        out = features(x)
+    finally:
+        for h in hooks:
+            h.remove()
+    return None if ran else tuple(out)
+
+
+def repeat_batch(t: Any, k: int) -> Any:
+    """A tensor ``(B, ...)`` repeated ``k`` times along the batch axis (``(k*B, ...)``, sample-major, in the
+    tensor's memory format, so dropout masks land where whole passes put them); other values as they are."""
+    return torch.cat([t] * k) if isinstance(t, Tensor) else t
 
 
 @torch.no_grad()
@@ -32,8 +60,9 @@ def mc_predict(
         model: maps ``(B, 1, H, W)`` to ``(B, 1, H', W')``; must contain a dropout layer with ``p > 0``.
         x: ``(B, 1, H, W)`` input.
         samples: number of passes (SPEC: TULIP 20 in batches of 8, LiDAR-SR 50).
-        batch: passes run per forward; ``x`` is repeated ``batch`` times along the batch axis (the last chunk
-            holds the remainder when ``samples % batch != 0``), so memory grows with ``batch * B``.
+        batch: passes run per forward; ``x`` (or the output of ``forward_features``, see the module doc) is
+            repeated ``batch`` times along the batch axis (the last chunk holds the remainder when
+            ``samples % batch != 0``), so memory grows with ``batch * B``.
         seed: seeds the dropout masks (the global RNG is forked, so the caller's RNG state is left untouched);
             ``None`` draws from the current global RNG.
         transform: applied to every sample before the statistics, e.g. network space -> metres, so that the
@@ -61,10 +90,14 @@ def mc_predict(
         with torch.random.fork_rng(devices=devices, enabled=seed is not None):
             if seed is not None:
                 torch.manual_seed(seed)
+            front = deterministic_features(model, x, active)
             n, mean, m2 = 0, 0.0, 0.0
             for start in range(0, samples, batch):
                 k = min(batch, samples - start)
-                y = model(x.repeat(k, *([1] * (x.ndim - 1))))
+                if front is None:
+                    y = model(repeat_batch(x, k))
+                else:
+                    y = model.forward_head(*(repeat_batch(t, k) for t in front))
                 y = (transform(y) if transform else y).unflatten(0, (k, x.shape[0]))
                 # Chan et al. pairwise update of the running mean and sum of squared deviations (exact for n=0).
                 y_mean = y.mean(0)

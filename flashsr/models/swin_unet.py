@@ -22,8 +22,8 @@ from typing import Callable
 import torch
 from torch import nn
 
-from flashsr.models.layers import (NormLayer, PatchEmbed, PatchMerging, PixelShuffleHead, SwinBlock, WindowAttention,
-                                   effective_window, init_weights, to_pair)
+from flashsr.models.layers import (Dropout, NormLayer, PatchEmbed, PatchMerging, PixelShuffleHead, SwinBlock,
+                                   WindowAttention, effective_window, init_weights, to_pair)
 
 
 @dataclass
@@ -31,9 +31,12 @@ class SwinUNetConfig:
     """Hyper-parameters (official argument names where they exist).
 
     ``img_size`` is the nominal input ``(rows, cols)`` (validated at construction, used as the benchmark input);
-    other sizes work at run time. ``upscale`` is the vertical factor done by the head. ``dropout`` is the MC-dropout
-    rate: it is added (as an independent dropout) to the hidden layer of every block's MLP and applied to the decoder
-    features before the head; 0 keeps the official model unchanged. ``norm_eps``: TULIP 1e-6, FLASH 1e-5.
+    other sizes work at run time. ``upscale`` is the vertical factor done by the head. ``drop_rate`` is the
+    official dropout (after the patch embedding, attention projections and MLPs, everywhere). ``dropout`` is the
+    MC-dropout rate: a :class:`~flashsr.models.layers.Dropout` on the input of every decoder stage (after its skip) and on the features
+    before the head; the encoder has none, so :func:`~flashsr.models.mc_dropout.mc_predict` computes it once per
+    frame (:meth:`SwinUNet.forward_features`). 0 keeps the official model unchanged. ``norm_eps``: TULIP 1e-6,
+    FLASH 1e-5.
     """
 
     img_size: tuple[int, int] = (16, 1024)
@@ -118,12 +121,11 @@ class SwinStage(nn.Module):
                  downsample: nn.Module | None = None, upsample: nn.Module | None = None):
         super().__init__()
         wh, ww = cfg.window_size
-        hidden_drop = 1.0 - (1.0 - cfg.drop_rate) * (1.0 - cfg.dropout)  # official drop then MC dropout, as one
         self.blocks = nn.ModuleList(
             SwinBlock(dim, num_heads, cfg.window_size, (0, 0) if i % 2 == 0 else (wh // 2, ww // 2),
                       mlp_ratio=cfg.mlp_ratio, qkv_bias=cfg.qkv_bias, drop=cfg.drop_rate,
                       attn_drop=cfg.attn_drop_rate, drop_path=drop_path[i], norm_layer=norm_layer,
-                      attn_layer=attn_layer, hidden_drop=hidden_drop)
+                      attn_layer=attn_layer)
             for i in range(depth))
         self.downsample = downsample
         self.upsample = upsample
@@ -156,16 +158,17 @@ class SwinUNet(nn.Module):
                              **resample)
 
         self.patch_embed = PatchEmbed(cfg.patch_size, cfg.in_chans, cfg.embed_dim, norm, cfg.circular_padding)
-        self.pos_drop = nn.Dropout(cfg.drop_rate)
+        self.pos_drop = Dropout(cfg.drop_rate)
         self.encoder_layers = nn.ModuleList(
             stage(i, downsample=PatchMerging(dims[i], norm) if i < n - 1 else None) for i in range(n))
         self.bottleneck = parts.upsample_layer(dims[-1], norm)
         dec = range(n - 2, -1, -1)  # decoder stage k works at encoder stage k's resolution and reuses its drop path
         self.skip_connections = nn.ModuleList(parts.skip_layer(dims[k], norm) for k in dec)
+        self.decoder_drops = nn.ModuleList(Dropout(cfg.dropout) for _ in dec)
         self.decoder_layers = nn.ModuleList(
             stage(k, upsample=parts.upsample_layer(dims[k], norm) if k > 0 else None) for k in dec)
         self.norm_up = norm(cfg.embed_dim)
-        self.head_drop = nn.Dropout(cfg.dropout)
+        self.head_drop = Dropout(cfg.dropout)
         self.head = PixelShuffleHead(cfg.embed_dim, (cfg.upscale, cfg.patch_size[1]), cfg.in_chans)
         self.apply(init_weights)
         self.check_input_size(*cfg.img_size)
@@ -190,6 +193,14 @@ class SwinUNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``x (B, in_chans, H, W)`` network-space image -> ``(B, in_chans, upscale*H, W)``."""
+        return self.forward_head(*self.forward_features(x))
+
+    def forward_features(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Encoder half: patch embedding, encoder stages, bottleneck up-sampler.
+
+        Returns ``(bottleneck, *skips)``: the up-sampled bottleneck tokens and the encoder features the decoder
+        uses, deepest first, all ``(B, h, w, C)``. No ``dropout`` site lies here (only the official ``drop_rate``).
+        """
         if x.ndim != 4 or x.shape[1] != self.config.in_chans:
             raise ValueError(f"expected (B, {self.config.in_chans}, H, W), got {tuple(x.shape)}")
         if not torch.compiler.is_compiling():
@@ -199,7 +210,10 @@ class SwinUNet(nn.Module):
         for layer in self.encoder_layers:
             skips.append(x)
             x = layer(x)
-        x = self.bottleneck(x)
-        for skip, layer, enc in zip(self.skip_connections, self.decoder_layers, reversed(skips[:-1])):
-            x = layer(skip(enc, x))
+        return (self.bottleneck(x), *reversed(skips[:-1]))
+
+    def forward_head(self, x: torch.Tensor, *skips: torch.Tensor) -> torch.Tensor:
+        """Decoder half, from :meth:`forward_features`' outputs to ``(B, in_chans, upscale*H, W)``."""
+        for skip, drop, layer, enc in zip(self.skip_connections, self.decoder_drops, self.decoder_layers, skips):
+            x = layer(drop(skip(enc, x)))
         return self.head(self.head_drop(self.norm_up(x)))

@@ -15,8 +15,10 @@ real neighbours). Heights 8/16/32 and widths 512/1024 need no padding. A map sma
 window as large as the map (:func:`flashsr.models.layers.effective_window`). SwinIR's RGB mean/range
 normalisation is dropped (one channel of network-space ranges).
 
-MC dropout (``dropout``, default 0 = SwinIR unchanged), as in TULIP/FLASH here: an extra independent dropout on
-every block's MLP hidden layer and a ``Dropout`` on the deep features before the upsampler.
+MC dropout (``dropout``, default 0 = SwinIR unchanged), as in TULIP/FLASH here: only the second half of the network
+samples, with a ``Dropout`` on the input of each of the last ``floor(groups / 2)`` residual groups (3 of SwinIR-M's
+6; none of the tiny config's 1) and on the deep features before the upsampler, so :func:`~flashsr.models.mc_dropout.mc_predict` runs the first half once per frame
+(:meth:`SwinIRRange.forward_features`).
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from flashsr.models.layers import SwinBlock, init_weights
+from flashsr.models.layers import Dropout, SwinBlock, init_weights
 from flashsr.models.registry import register_model
 
 
@@ -32,12 +34,12 @@ class ResidualSwinGroup(nn.Module):
     """SwinIR's RSTB on ``(B, H, W, C)``: ``x + conv3x3(blocks(x))``; blocks alternate shift 0 and window/2."""
 
     def __init__(self, dim: int, depth: int, num_heads: int, window_size: int, mlp_ratio: float, drop: float,
-                 attn_drop: float, drop_path: list[float], hidden_drop: float):
+                 attn_drop: float, drop_path: list[float]):
         super().__init__()
         window, half = (window_size, window_size), (window_size // 2, window_size // 2)
         self.blocks = nn.Sequential(*(
             SwinBlock(dim, num_heads, window, shift_size=half if i % 2 else (0, 0), mlp_ratio=mlp_ratio, drop=drop,
-                      attn_drop=attn_drop, drop_path=drop_path[i], hidden_drop=hidden_drop)
+                      attn_drop=attn_drop, drop_path=drop_path[i])
             for i in range(depth)
         ))
         self.conv = nn.Conv2d(dim, dim, 3, padding=1)
@@ -79,18 +81,19 @@ class SwinIRRange(nn.Module):
         self.upscale, self.window_size = upscale, window_size
         self.conv_first = nn.Conv2d(1, embed_dim, 3, padding=1)
         self.embed_norm = nn.LayerNorm(embed_dim)
-        self.pos_drop = nn.Dropout(drop_rate)
+        self.pos_drop = Dropout(drop_rate)
         dpr = torch.linspace(0, drop_path_rate, sum(depths)).tolist()
-        hidden_drop = 1.0 - (1.0 - drop_rate) * (1.0 - dropout)  # official dropout then MC dropout, as one
         starts = [sum(depths[:i]) for i in range(len(depths))]
         self.layers = nn.ModuleList(
             ResidualSwinGroup(embed_dim, d, h, window_size, mlp_ratio, drop_rate, attn_drop_rate,
-                              dpr[s:s + d], hidden_drop)
+                              dpr[s:s + d])
             for d, h, s in zip(depths, num_heads, starts)
         )
+        self.sampled_from = (len(depths) + 1) // 2  # groups from this index on get an MC-dropout input
+        self.group_drops = nn.ModuleList(Dropout(dropout) for _ in depths[self.sampled_from:])
         self.norm = nn.LayerNorm(embed_dim)
         self.conv_after_body = nn.Conv2d(embed_dim, embed_dim, 3, padding=1)
-        self.head_drop = nn.Dropout(dropout)
+        self.head_drop = Dropout(dropout)
         self.conv_before_upsample = nn.Sequential(nn.Conv2d(embed_dim, num_feat, 3, padding=1),
                                                   nn.LeakyReLU(inplace=True))
         self.upsample = nn.Conv2d(num_feat, upscale * num_feat, 3, padding=1)
@@ -114,17 +117,27 @@ class SwinIRRange(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``x``: ``(B, 1, H, W)`` network-space ranges -> ``(B, 1, upscale*H, W)``."""
+        return self.forward_head(*self.forward_features(x))
+
+    def forward_features(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tuple[int, int]]:
+        """First half (no ``dropout`` site): tokens ``(B, h, w, C)`` after the first ``sampled_from`` groups, the
+        ``conv_first`` output ``(B, C, h, w)`` of the padded input, and ``(H, W)`` of the unpadded input."""
         if x.ndim != 4 or x.shape[1] != 1:
             raise ValueError(f"SwinIR-range expects (B, 1, H, W), got {tuple(x.shape)}")
-        H, W = x.shape[-2:]
         feat = self.conv_first(self.pad(x)).contiguous(memory_format=torch.channels_last)  # = (B, H, W, C) tokens
         t = self.pos_drop(self.embed_norm(feat.permute(0, 2, 3, 1)))
-        for layer in self.layers:
+        for layer in self.layers[:self.sampled_from]:
             t = layer(t)
+        return t, feat, (x.shape[-2], x.shape[-1])
+
+    def forward_head(self, t: torch.Tensor, feat: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        """Second half, from :meth:`forward_features`' outputs to ``(B, 1, upscale*H, W)``."""
+        for drop, layer in zip(self.group_drops, self.layers[self.sampled_from:]):
+            t = layer(drop(t))
         y = self.conv_after_body(self.norm(t).permute(0, 3, 1, 2)) + feat
         y = self.upsample(self.conv_before_upsample(self.head_drop(y)))
         y = self.conv_last(vertical_pixel_shuffle(y, self.upscale))
-        return y[:, :, : self.upscale * H, :W]
+        return y[:, :, : self.upscale * size[0], :size[1]]
 
 
 SWINIR_M = dict(embed_dim=180, depths=(6,) * 6, num_heads=(6,) * 6, window_size=8, mlp_ratio=2.0, num_feat=64)

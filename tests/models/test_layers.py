@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flashsr.models.flash import FrequencyAwareAttention, irfft2_matmul, rfft2_matmul
-from flashsr.models.layers import (CBAM, DropPath, PatchEmbed, PatchExpanding, PatchMerging, PatchUnmerging,
+from flashsr.models.layers import (CBAM, DropPath, Dropout, PatchEmbed, PatchExpanding, PatchMerging, PatchUnmerging,
                                    PixelShuffleHead, SwinBlock, WindowAttention, effective_window,
                                    relative_position_index, shifted_window_mask, window_partition, window_reverse)
 
@@ -234,3 +234,49 @@ def test_frequency_branch_float32_under_bf16_autocast(backend):
         ref = fa.frequency_branch(x.bfloat16().float())
     assert torch.allclose(f, ref, atol=1e-6)  # same as float32 math on the same (bf16) input
     assert out.dtype == torch.float32 and torch.isfinite(out).all()
+
+
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last", "transposed"])
+@pytest.mark.parametrize("p", [0.1, 0.25, 0.5])
+def test_dropout_rate_scale_and_lanes(layout, p):
+    """Drop fraction, exact scale, no bias in any of the four 16-bit lanes of a 64-bit draw, no lane correlation."""
+    x = torch.ones(4, 16, 32, 64)
+    if layout == "channels_last":
+        x = x.contiguous(memory_format=torch.channels_last)
+    elif layout == "transposed":
+        x = x.transpose(1, 3)  # neither contiguous nor channels-last: the mask is laid out in logical order
+    drop = Dropout(p).train()
+    torch.manual_seed(0)
+    y = drop(x)
+    rate = round(p * 65536) / 65536
+    n = y.numel()
+    assert y.shape == x.shape
+    if layout != "transposed":
+        assert y.stride() == x.stride()  # layout kept (the next conv stays on its fast path)
+    dropped = (y == 0).flatten().double()
+    assert y.unique().tolist() == [0.0, pytest.approx(1 / (1 - rate), rel=1e-6)]
+    sigma = (rate * (1 - rate) / n) ** 0.5
+    assert abs(dropped.mean().item() - rate) < 5 * sigma
+    for lane in range(4):  # element 4k + lane comes from the same 64-bit word as its three neighbours
+        assert abs(dropped[lane::4].mean().item() - rate) < 5 * 2 * sigma
+    a, b = dropped[0::2] - rate, dropped[1::2] - rate
+    assert abs((a * b).mean().item()) < 5 * rate * (1 - rate) / (n / 2) ** 0.5
+    assert abs(y.mean().item() - 1.0) < 5 * (rate / (1 - rate) / n) ** 0.5  # unbiased
+
+
+def test_dropout_seeding_eval_gradient_and_fallbacks():
+    drop = Dropout(0.3).train()
+    x = torch.randn(2, 8, 16, requires_grad=True)
+    torch.manual_seed(1)
+    a = drop(x)
+    torch.manual_seed(1)
+    b = drop(x)
+    assert torch.equal(a, b) and not torch.equal(a, drop(x))
+    a.sum().backward()
+    assert torch.equal(x.grad, (a != 0).float() / (1 - round(0.3 * 65536) / 65536))
+    assert torch.equal(drop.eval()(x), x) and torch.equal(Dropout(0.0).train()(x), x)
+    assert isinstance(drop, torch.nn.Dropout)
+    inplace = Dropout(0.3, inplace=True).train()
+    z = torch.ones(1000)
+    inplace(z)
+    assert (z == 0).any()  # nn.Dropout's in-place path

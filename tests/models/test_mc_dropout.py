@@ -96,3 +96,52 @@ def test_transform_and_filter():
     m = torch.tensor([10.0, 10.0, 0.0, 5.0])
     s = torch.tensor([0.2, 0.4, 0.0, 0.1])
     assert mc_filter(m, s).tolist() == [10.0, 0.0, 0.0, 5.0]
+
+
+class _Whole(nn.Module):
+    """The same model without ``forward_features``: mc_predict must run it whole for every pass."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x):
+        return self.model(x)
+
+
+def _count_calls(module: nn.Module) -> list:
+    calls = []
+    module.register_forward_hook(lambda m, args, out: calls.append(args[0].shape[0]))
+    return calls
+
+
+@pytest.mark.parametrize("name,front,shape", [
+    ("tulip_tiny", "patch_embed", (2, 1, 16, 256)),
+    ("flash_tiny", "patch_embed", (2, 1, 16, 256)),
+    ("lidarsr_tiny", "head", (2, 1, 16, 64)),
+    ("swinir_range_tiny", "conv_first", (2, 1, 12, 60)),  # padded input: the crop size travels with the features
+])
+def test_split_forward_runs_the_front_once_and_equals_whole_passes(name, front, shape):
+    torch.manual_seed(0)
+    model = create_model(name, dropout=0.3)
+    x = torch.rand(shape)
+    calls = _count_calls(getattr(model, front))
+    mean, std = mc_predict(model, x, samples=5, batch=2, seed=7)
+    assert calls == [2]  # the deterministic front ran once, on the 2 frames, not once per chunk of passes
+    calls.clear()
+    ref_mean, ref_std = mc_predict(_Whole(model), x, samples=5, batch=2, seed=7)
+    assert calls == [4, 4, 2]
+    assert (std > 0).any()
+    torch.testing.assert_close(mean, ref_mean, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(std, ref_std, rtol=1e-4, atol=1e-5)
+
+
+def test_dropout_in_the_front_falls_back_to_whole_passes():
+    """The official ``drop_rate`` puts dropout in the encoder too: then every pass must run the encoder."""
+    model = create_model("tulip_tiny", drop_rate=0.2)
+    x = torch.rand(1, 1, 16, 256)
+    calls = _count_calls(model.patch_embed)
+    mean, std = mc_predict(model, x, samples=3, batch=2, seed=0)
+    assert calls == [1, 2, 1]  # the rejected check, then one per chunk
+    ref_mean, ref_std = mc_predict(_Whole(model), x, samples=3, batch=2, seed=0)
+    assert (std > 0).any() and not torch.equal(mean, ref_mean)  # the check drew masks: another stream, same law

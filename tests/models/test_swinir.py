@@ -59,7 +59,10 @@ def test_dropout_override_keeps_params():
     base = create_model("swinir_range_tiny")
     mc = create_model("swinir_range_tiny", dropout=0.2)
     assert _count(mc) == _count(base)
-    assert [m.p for m in dropout_layers(mc)] == pytest.approx([0.2] * 3)  # 2 MLP hidden + 1 before the upsampler
+    assert [m.p for m in dropout_layers(mc)] == pytest.approx([0.2])  # before the upsampler (1 group: none in it)
+    full = create_model("swinir_range", dropout=0.2)  # SwinIR-M: inputs of groups 3-5, then before the upsampler
+    assert [n for n, m in full.named_modules() if m in dropout_layers(full)] == [
+        "group_drops.0", "group_drops.1", "group_drops.2", "head_drop"]
     overrides = dict(embed_dim=16, depths=(2,), num_heads=(4,), window_size=4, mlp_ratio=1.0, drop_path_rate=0.0,
                      drop_rate=0.1, attn_drop_rate=0.1)
     model = create_model("swinir_range_tiny", **overrides)

@@ -130,6 +130,8 @@ def test_mc_dropout_really_samples(name):
         assert torch.equal(mc(x), base(x))  # dropout only acts when switched on
         drops = [m for m in mc.modules() if isinstance(m, nn.Dropout) and m.p > 0]
         assert drops and all(not isinstance(m, DropPath) for m in drops)
+        # decoder only (the encoder runs once per frame under MC sampling): each decoder stage input + the head
+        assert [n for n, m in mc.named_modules() if m in drops] == ["decoder_drops.0", "decoder_drops.1", "head_drop"]
         for m in drops:
             m.train()
         a, b = mc(x), mc(x)
