@@ -1,6 +1,6 @@
 # LiDAR-SR (Shan et al. 2020, SPEC 3.3) on KITTI: L1, Adam 1e-4 (= AdamW without weight decay), batch 32,
-# ranges 2-80 m. Differences from the paper: flashsr's network space is log1p(r/80) (the paper divides by 100)
-# and no Gaussian input noise is added; the paper gives no epoch count, so this uses TULIP's 600.
+# ranges 2-80 m, Gaussian noise of 0.03 m on the measured input pixels. Differences from the paper: flashsr's
+# network space is log1p(r/80) (the paper divides by 100); the paper gives no epoch count, so this uses TULIP's 600.
 #   flashsr train --config configs/lidarsr_kitti.yaml data.root=/path/to/kitti
 # data.root: a KITTI raw or odometry folder (split by drive), or give data.train_list/data.val_list (flashsr split).
 model:
@@ -10,7 +10,7 @@ data:
   sensor: kitti-tulip
   factor: 4
   range_window: [2.0, 80.0]
-  augment: {roll: false, flip: false, crop_width: null}
+  augment: {roll: false, flip: false, crop_width: null, input_noise_m: 0.03}
   batch_size: 32         # per process
   workers: 8
 optim:

@@ -69,6 +69,24 @@ def test_dataset_augmentation_is_seeded_and_crops(kitti_tree):
     assert float(r.max()) <= 30.0 + 1e-3 and float(r[r > 0].min()) >= 2.0 - 1e-3
 
 
+def test_input_noise_on_measured_low_res_pixels_only(kitti_tree):
+    files = find_scans(kitti_tree)[:2]
+    clean = RangePairDataset(files, S, augment=Augment(roll=False, flip=False))
+    noisy = RangePairDataset(files, S, augment=Augment(roll=False, flip=False, input_noise_m=0.05), seed=1)
+    (low0, high0), (low, high) = clean[0], noisy[0]
+    assert torch.equal(high, high0)  # the target stays clean
+    r0, r = from_network(low0), from_network(low)
+    measured = r0 > 0
+    assert torch.equal(r[~measured], r0[~measured]) and (r[measured] > 0).all()  # empty stays empty, and vice versa
+    d = (r - r0)[measured]
+    assert d.std().item() == pytest.approx(0.05, rel=0.1) and abs(d.mean().item()) < 0.005
+    assert torch.equal(noisy[0][0], low)  # seeded per (seed, epoch, frame)
+    noisy.set_epoch(1)
+    assert not torch.equal(noisy[0][0], low)
+    with pytest.raises(ValueError, match="input_noise_m"):
+        Augment(input_noise_m=-0.1)
+
+
 def test_prepare_is_resumable_and_skips_corrupt(kitti_tree, tmp_path):
     bad = kitti_tree / "odo" / "sequences" / "01" / "velodyne" / "000009.bin"
     bad.write_bytes(b"\x00" * 10)

@@ -35,17 +35,26 @@ def load_range_image(path: "str | Path", sensor: Sensor, *, columns: int | None 
 
 @dataclass
 class Augment:
-    """Training augmentations on the full-resolution image (applied before beam down-sampling).
+    """Training augmentations: geometric ones on the full-resolution image (before beam down-sampling), noise on
+    the network input only.
 
     Attributes:
         roll: roll the image by a random number of columns (a rotation of the sensor about z).
         flip: mirror the azimuth axis with probability 0.5.
         crop_width: keep a random window of this many columns (None: full width).
+        input_noise_m: std in metres of Gaussian noise added to the measured (non-empty) pixels of the low-res
+            input, the target staying clean (LiDAR-SR trains with 0.03 m, SPEC 3.3); a noisy range that leaves
+            ``(0, inf)`` is clamped to 1 mm so that a measured pixel never turns empty. 0: off.
     """
 
     roll: bool = True
     flip: bool = True
     crop_width: int | None = None
+    input_noise_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.input_noise_m >= 0:
+            raise ValueError(f"input_noise_m must be >= 0, got {self.input_noise_m}")
 
     def __call__(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         if self.roll:
@@ -57,13 +66,20 @@ class Augment:
             image = image[..., start:start + self.crop_width]
         return np.ascontiguousarray(image)
 
+    def noise(self, low_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """``low_m`` (metres, any shape) with ``input_noise_m`` Gaussian noise on its non-empty pixels."""
+        if not self.input_noise_m:
+            return low_m
+        noisy = low_m + rng.normal(0.0, self.input_noise_m, low_m.shape).astype(np.float32)
+        return np.where(low_m > 0, np.maximum(noisy, np.float32(1e-3)), low_m)
+
 
 class RangePairDataset(Dataset):
     """(low-res, high-res) range-image pairs in network space, one per frame.
 
     Item ``i`` is ``(low, high)``: ``high`` is ``(1, H, W)`` float32 ``log1p(r / 80)`` of frame ``i`` (pixels
     outside ``range_window`` metres set to 0, empty), ``low`` is ``(1, H / factor, W)`` rows ``offset::factor``
-    of it. With ``augment``, each item draws its augmentation from a generator seeded by ``(seed, epoch, i)``, so
+    of it (plus noise on its measured pixels with ``augment.input_noise_m``). With ``augment``, each item draws its augmentation from a generator seeded by ``(seed, epoch, i)``, so
     a run is reproducible and resumable (call :meth:`set_epoch`). With ``cache``, each frame's windowed image
     is kept in memory after its first read (augmentation still runs per item on a copy); use it with
     ``num_workers=0``, since worker processes do not share the cache.
@@ -101,7 +117,13 @@ class RangePairDataset(Dataset):
 
     def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
         image = self.range_image(i)
+        low_m = None
         if self.augment is not None:
-            image = self.augment(image, np.random.default_rng([self.seed, self.epoch, i]))
+            rng = np.random.default_rng([self.seed, self.epoch, i])
+            image = self.augment(image, rng)
+            if self.augment.input_noise_m:
+                low_m = self.augment.noise(downsample(image, self.factor, self.offset), rng)
         high = torch.from_numpy(to_network(image))[None]
-        return downsample(high, self.factor, self.offset).contiguous(), high
+        if low_m is None:
+            return downsample(high, self.factor, self.offset).contiguous(), high
+        return torch.from_numpy(to_network(low_m))[None], high

@@ -41,14 +41,17 @@ class ModelConfig:
 
 @dataclass
 class AugmentConfig:
-    """Augmentations of :class:`flashsr.data.Augment`: random roll and flip in azimuth, random crop (columns)."""
+    """Augmentations of :class:`flashsr.data.Augment`: random roll and flip in azimuth, random crop (columns),
+    Gaussian noise of ``input_noise_m`` metres on the measured pixels of the low-res input (LiDAR-SR: 0.03)."""
 
     roll: bool = True
     flip: bool = True
     crop_width: int | None = None
+    input_noise_m: float = 0.0
 
     def __post_init__(self) -> None:
         _check(self.crop_width is None or self.crop_width >= 1, "data.augment.crop_width", "must be >= 1 or null")
+        _check(self.input_noise_m >= 0, "data.augment.input_noise_m", "must be >= 0")
 
 
 @dataclass

@@ -20,12 +20,14 @@ def write(tmp_path: Path, data: dict) -> Path:
 def test_defaults_overrides_and_coercion(tmp_path):
     cfg = load_config(write(tmp_path, BASE | {"optim": {"lr": 1, "eps": "1e-7"}}), [
         "train.epochs=3", "optim.betas=[0.9, 0.999]", "data.range_window=null", "data.simulate.frames=10",
-        "model.kwargs.embed_dim=48", "data.augment.crop_width=256", "train.out_dir=runs/x"])
+        "model.kwargs.embed_dim=48", "data.augment.crop_width=256", "data.augment.input_noise_m=0.03",
+        "train.out_dir=runs/x"])
     assert cfg.optim.lr == 1.0 and isinstance(cfg.optim.lr, float)  # int accepted where a float is expected
     assert cfg.optim.eps == 1e-7  # YAML 1.1 reads 1e-7 as a string; a float field accepts it
     assert cfg.train.epochs == 3 and cfg.optim.betas == (0.9, 0.999) and cfg.data.range_window is None
     assert cfg.data.simulate.frames == 10 and cfg.data.simulate.sensor == "hdl64e-kitti"  # section created
     assert cfg.model.kwargs == {"embed_dim": 48} and cfg.data.augment.crop_width == 256
+    assert cfg.data.augment.input_noise_m == 0.03
     assert cfg.schedule.name == "tulip" and cfg.data.sensor == "kitti-tulip"
 
 
@@ -47,6 +49,7 @@ def test_round_trip(tmp_path):
     (["optim.lr=-1"], "optim.lr: must be > 0"),
     (["data.range_window=[80, 2]"], "data.range_window: need 0 <= min < max"),
     (["data.augment=5"], "data.augment: expected a mapping"),
+    (["data.augment.input_noise_m=-0.03"], "data.augment.input_noise_m: must be >= 0"),
     (["schedule.warmup_epochs=700"], "schedule.warmup_epochs: the tulip schedule needs warmup_epochs < train.epochs"),
     (["data.sensor=nope"], "data.sensor: unknown sensor 'nope'"),
     (["data.sensor={name: s, beams: 16}"], "data.sensor: sensor 's': give either elevations_deg or both"),
