@@ -79,8 +79,9 @@ class RangePairDataset(Dataset):
 
     Item ``i`` is ``(low, high)``: ``high`` is ``(1, H, W)`` float32 ``log1p(r / 80)`` of frame ``i`` (pixels
     outside ``range_window`` metres set to 0, empty), ``low`` is ``(1, H / factor, W)`` rows ``offset::factor``
-    of it (plus noise on its measured pixels with ``augment.input_noise_m``). With ``augment``, each item draws its augmentation from a generator seeded by ``(seed, epoch, i)``, so
-    a run is reproducible and resumable (call :meth:`set_epoch`). With ``cache``, each frame's windowed image
+    of it (plus noise on its measured pixels with ``augment.input_noise_m``). With ``augment``, each item draws
+    its augmentation from a generator seeded by ``(seed, epoch, i)``, so a run is reproducible and resumable
+    (call :meth:`set_epoch`). With ``cache``, each frame's windowed image
     is kept in memory after its first read (augmentation still runs per item on a copy); use it with
     ``num_workers=0``, since worker processes do not share the cache.
     """

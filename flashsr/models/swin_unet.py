@@ -33,10 +33,10 @@ class SwinUNetConfig:
     ``img_size`` is the nominal input ``(rows, cols)`` (validated at construction, used as the benchmark input);
     other sizes work at run time. ``upscale`` is the vertical factor done by the head. ``drop_rate`` is the
     official dropout (after the patch embedding, attention projections and MLPs, everywhere). ``dropout`` is the
-    MC-dropout rate: a :class:`~flashsr.models.layers.Dropout` on the input of every decoder stage (after its skip) and on the features
-    before the head; the encoder has none, so :func:`~flashsr.models.mc_dropout.mc_predict` computes it once per
-    frame (:meth:`SwinUNet.forward_features`). 0 keeps the official model unchanged. ``norm_eps``: TULIP 1e-6,
-    FLASH 1e-5.
+    MC-dropout rate: a :class:`~flashsr.models.layers.Dropout` on the input of every decoder stage (after its
+    skip) and on the features before the head; the encoder has none, so
+    :func:`~flashsr.models.mc_dropout.mc_predict` computes it once per frame (:meth:`SwinUNet.forward_features`).
+    0 keeps the official model unchanged. ``norm_eps``: TULIP 1e-6, FLASH 1e-5.
     """
 
     img_size: tuple[int, int] = (16, 1024)

@@ -17,7 +17,8 @@ normalisation is dropped (one channel of network-space ranges).
 
 MC dropout (``dropout``, default 0 = SwinIR unchanged), as in TULIP/FLASH here: only the second half of the network
 samples, with a ``Dropout`` on the input of each of the last ``floor(groups / 2)`` residual groups (3 of SwinIR-M's
-6; none of the tiny config's 1) and on the deep features before the upsampler, so :func:`~flashsr.models.mc_dropout.mc_predict` runs the first half once per frame
+6; none of the tiny config's 1) and on the deep features before the upsampler, so
+:func:`~flashsr.models.mc_dropout.mc_predict` runs the first half once per frame
 (:meth:`SwinIRRange.forward_features`).
 """
 from __future__ import annotations
