@@ -2,8 +2,9 @@
 
 Decisions:
 
-- Input ``input`` ``(batch, 1, height, width)`` network-space ``log1p(r/80)``, output ``output``
-  ``(batch, 1, factor*height, width)``; the batch axis is dynamic, height and width are fixed at export.
+- Input ``input`` ``(batch, 1, height, width)`` network-space ``log1p(r/80)`` (``r/100`` for a checkpoint trained
+  with ``data.encoding: linear``; its metadata says which), output ``output`` ``(batch, 1, factor*height, width)``;
+  the batch axis is dynamic, height and width are fixed at export.
 - ONNX uses the TorchScript-based exporter (``dynamo=False``, opset 17): on torch 2.13 the ``dynamo=True``
   exporter fails on the Swin models (TULIP: its SDPA decomposition emits an invalid ``view``; FLASH: the batch
   axis comes out static). The example input has batch 2, so that no shape is traced as the constant 1 (a batch-1

@@ -1,7 +1,8 @@
 """Inference: up-sample range images and point clouds with any flashsr model (``Upsampler``).
 
 Data path (DESIGN "one data path"): low-res points --project(sensor.low_res(factor))--> ``(h, W)`` metres
---log1p(r/80)--> model --80*expm1--> ``(H, W)`` metres --keep 2-80 m, copy measured rows back--> unproject.
+--to_network (log1p(r/80); r/100 for a model trained with the linear encoding)--> model --from_network-->
+``(H, W)`` metres --keep 2-80 m, copy measured rows back--> unproject.
 
 Decisions:
 
@@ -31,7 +32,8 @@ from torch import nn
 
 from flashsr.models import create_model, list_models
 from flashsr.models.mc_dropout import mc_filter, mc_predict
-from flashsr.projection import clip_range, from_network, point_rows, project, to_network, unproject
+from flashsr.projection import (check_encoding, clip_range, from_network, point_rows, project, to_network,
+                                unproject)
 from flashsr.sensors import DEFAULT_SENSOR, Sensor, get_sensor, sensor_from_dict
 
 #: Keys that only an official FLASH state dict has (TULIP's has neither).
@@ -76,12 +78,14 @@ class Upsampler:
         valid_range: predicted ranges outside ``[min, max]`` metres are dropped.
         input_window: when set, input pixels outside ``[min, max]`` metres are zeroed *before the model* (official
             FLASH training did this); the measured rows copied to the output stay unfiltered.
+        encoding: the model's network space (:func:`flashsr.projection.to_network`): ``"log"`` (TULIP/FLASH and
+            every checkpoint that does not say otherwise) or ``"linear"`` (``r/100``, LiDAR-SR's recipe).
     """
 
     def __init__(self, model: nn.Module, *, sensor: "Sensor | str | dict" = DEFAULT_SENSOR,
                  factor: int | None = None, offset: int = 0, device: "str | torch.device" = "cpu",
                  amp: bool = False, valid_range: tuple[float, float] = (2.0, 80.0),
-                 input_window: tuple[float, float] | None = None) -> None:
+                 input_window: tuple[float, float] | None = None, encoding: str = "log") -> None:
         self.device = torch.device(device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device {device!r} requested but CUDA is not available")
@@ -90,6 +94,7 @@ class Upsampler:
         self.factor = factor or model_upscale(model)
         self.offset, self.amp = offset, amp
         self.valid_range, self.input_window = valid_range, input_window
+        self.encoding = check_encoding(encoding)
         if not 0 <= offset < self.factor:
             raise ValueError(f"need 0 <= offset < factor, got offset={offset}, factor={self.factor}")
 
@@ -109,8 +114,8 @@ class Upsampler:
         """Load a ``.safetensors`` checkpoint written by flashsr's training code, or an official TULIP/FLASH
         ``.pth``/``.pt`` (``family`` ``"tulip"``/``"flash"``, detected from the key names when None).
 
-        A flashsr checkpoint carries its model config, sensor, factor (and training ``range_window``, used as
-        ``input_window``); an official one is the KITTI setup: ``kitti-tulip`` sensor, factor 4, and for FLASH the
+        A flashsr checkpoint carries its model config, sensor, factor, range encoding (and training
+        ``range_window``, used as ``input_window``); an official one is the KITTI setup: ``kitti-tulip`` sensor, factor 4, and for FLASH the
         2-80 m input window of its training script. ``sensor`` overrides the stored sensor; ``overrides`` go to
         ``load_official`` (e.g. ``dropout=0.1`` for MC dropout).
         """
@@ -123,7 +128,8 @@ class Upsampler:
             model, meta = load_model(path, device=str(device))
             window = meta.get("range_window")
             return cls(model, sensor=sensor or sensor_from_dict(meta["sensor"]), factor=meta.get("factor"),
-                       device=device, amp=amp, input_window=tuple(window) if window else None)
+                       device=device, amp=amp, input_window=tuple(window) if window else None,
+                       encoding=meta.get("encoding", "log"))
         from flashsr.models.official import load_official, read_checkpoint
 
         checkpoint = read_checkpoint(path)
@@ -157,15 +163,15 @@ class Upsampler:
         ``mc_samples > 0`` switches to MC dropout (``mc_batch`` passes per forward) and the LiDAR-SR filter.
         """
         net_in = low_m if self.input_window is None else clip_range(low_m, *self.input_window)
-        x = to_network(net_in.to(self.device, torch.float32))[:, None]
+        x = to_network(net_in.to(self.device, torch.float32), self.encoding)[:, None]
         std = None
         with torch.inference_mode(), self._autocast():
             if mc_samples:
                 mean, std = mc_predict(self.model, x, samples=mc_samples, batch=mc_batch,
-                                       transform=lambda y: from_network(y.float()))
+                                       transform=lambda y: from_network(y.float(), self.encoding))
                 pred, std = mc_filter(mean, std, max_rel_std), std[:, 0].float()
             else:
-                pred = from_network(self.model(x).float())
+                pred = from_network(self.model(x).float(), self.encoding)
         h, w = low_m.shape[-2:]
         if tuple(pred.shape[-2:]) != (h * self.factor, w):
             raise ValueError(f"model returned {tuple(pred.shape[-2:])} for input {(h, w)}, expected "

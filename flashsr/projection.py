@@ -18,8 +18,12 @@ from flashsr.sensors import Sensor
 
 Array = TypeVar("Array", np.ndarray, torch.Tensor)
 
-#: Range scale of the network space: ``y = log1p(r / NETWORK_SCALE)`` (TULIP/FLASH).
+#: Range scale of the ``"log"`` network space: ``y = log1p(r / NETWORK_SCALE)`` (TULIP/FLASH).
 NETWORK_SCALE = 80.0
+#: Range scale of the ``"linear"`` network space: ``y = r / LINEAR_SCALE`` (LiDAR-SR).
+LINEAR_SCALE = 100.0
+#: Network-space encodings of ranges: ``"log"`` (TULIP/FLASH, the default) and ``"linear"`` (LiDAR-SR).
+ENCODINGS = ("log", "linear")
 
 
 @dataclass
@@ -215,18 +219,30 @@ def downsample(image: Array, factor: int = 4, offset: int = 0) -> Array:
     return image[..., offset::factor, :]
 
 
-def to_network(range_m: Array, scale: float = NETWORK_SCALE) -> Array:
-    """Metres -> network space ``log1p(r / scale)`` (numpy or torch)."""
+def check_encoding(encoding: str) -> str:
+    """``encoding`` if it is one of :data:`ENCODINGS`, else ``ValueError``."""
+    if encoding not in ENCODINGS:
+        raise ValueError(f"unknown range encoding {encoding!r}; use one of {ENCODINGS}")
+    return encoding
+
+
+def to_network(range_m: Array, encoding: str = "log") -> Array:
+    """Metres -> network space: ``"log"`` ``log1p(r / 80)`` (TULIP/FLASH) or ``"linear"`` ``r / 100`` (LiDAR-SR);
+    numpy (float32) or torch. Empty pixels (0) stay 0 in both."""
+    linear = check_encoding(encoding) == "linear"
     if isinstance(range_m, torch.Tensor):
-        return torch.log1p(range_m / scale)
-    return np.log1p(np.asarray(range_m, dtype=np.float32) / np.float32(scale))
+        return range_m / LINEAR_SCALE if linear else torch.log1p(range_m / NETWORK_SCALE)
+    r = np.asarray(range_m, dtype=np.float32)
+    return r / np.float32(LINEAR_SCALE) if linear else np.log1p(r / np.float32(NETWORK_SCALE))
 
 
-def from_network(y: Array, scale: float = NETWORK_SCALE) -> Array:
-    """Network space -> metres ``scale * expm1(y)`` (numpy or torch)."""
+def from_network(y: Array, encoding: str = "log") -> Array:
+    """Network space -> metres, the inverse of :func:`to_network` (``80 * expm1(y)`` or ``100 * y``)."""
+    linear = check_encoding(encoding) == "linear"
     if isinstance(y, torch.Tensor):
-        return scale * torch.expm1(y)
-    return np.float32(scale) * np.expm1(np.asarray(y, dtype=np.float32))
+        return y * LINEAR_SCALE if linear else NETWORK_SCALE * torch.expm1(y)
+    v = np.asarray(y, dtype=np.float32)
+    return v * np.float32(LINEAR_SCALE) if linear else np.float32(NETWORK_SCALE) * np.expm1(v)
 
 
 def clip_range(range_m: Array, min_range: float = 2.0, max_range: float = 80.0) -> Array:

@@ -69,6 +69,16 @@ def test_dataset_augmentation_is_seeded_and_crops(kitti_tree):
     assert float(r.max()) <= 30.0 + 1e-3 and float(r[r > 0].min()) >= 2.0 - 1e-3
 
 
+def test_dataset_linear_encoding(kitti_tree):
+    files = find_scans(kitti_tree)[:1]
+    low, high = RangePairDataset(files, S, encoding="linear")[0]
+    log_low, log_high = RangePairDataset(files, S)[0]
+    torch.testing.assert_close(high * 100, from_network(log_high), rtol=1e-5, atol=1e-4)
+    assert torch.equal(low, high[:, 0::4])
+    with pytest.raises(ValueError, match="unknown range encoding"):
+        RangePairDataset(files, S, encoding="lin")
+
+
 def test_input_noise_on_measured_low_res_pixels_only(kitti_tree):
     files = find_scans(kitti_tree)[:2]
     clean = RangePairDataset(files, S, augment=Augment(roll=False, flip=False))

@@ -184,9 +184,17 @@ def test_property_reprojection_is_idempotent(points):
 @settings(max_examples=50, deadline=None)
 @given(arrays(np.float32, st.tuples(st.integers(1, 8), st.integers(1, 8)), elements=st.floats(0, 200, width=32)))
 def test_property_network_transform_inverts(r):
-    np.testing.assert_allclose(from_network(to_network(r)), r, rtol=1e-5, atol=1e-4)
     t = torch.from_numpy(r)
-    torch.testing.assert_close(from_network(to_network(t)), t, rtol=1e-5, atol=1e-4)
+    for encoding in ("log", "linear"):
+        np.testing.assert_allclose(from_network(to_network(r, encoding), encoding), r, rtol=1e-5, atol=1e-4)
+        torch.testing.assert_close(from_network(to_network(t, encoding), encoding), t, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(to_network(r, "linear"), r / 100, rtol=1e-6)  # LiDAR-SR: r / 100
+    np.testing.assert_allclose(to_network(r), np.log1p(r.astype(np.float64) / 80), rtol=1e-5, atol=1e-7)
+
+
+def test_unknown_encoding_is_refused():
+    with pytest.raises(ValueError, match="unknown range encoding 'sqrt'"):
+        to_network(np.ones(3, np.float32), "sqrt")
 
 
 def test_unproject_torch_matches_numpy():

@@ -10,7 +10,7 @@ import torch
 from torch.utils.data import Dataset
 
 from flashsr.io import ScanFileError, read_range_image, read_scan, scan_suffix
-from flashsr.projection import clip_range, downsample, project, to_network
+from flashsr.projection import check_encoding, clip_range, downsample, project, to_network
 from flashsr.sensors import Sensor
 
 
@@ -77,8 +77,9 @@ class Augment:
 class RangePairDataset(Dataset):
     """(low-res, high-res) range-image pairs in network space, one per frame.
 
-    Item ``i`` is ``(low, high)``: ``high`` is ``(1, H, W)`` float32 ``log1p(r / 80)`` of frame ``i`` (pixels
-    outside ``range_window`` metres set to 0, empty), ``low`` is ``(1, H / factor, W)`` rows ``offset::factor``
+    Item ``i`` is ``(low, high)``: ``high`` is ``(1, H, W)`` float32 network-space ranges of frame ``i``
+    (``encoding``, :func:`flashsr.projection.to_network`: ``log1p(r / 80)`` by default; pixels outside
+    ``range_window`` metres set to 0, empty), ``low`` is ``(1, H / factor, W)`` rows ``offset::factor``
     of it (plus noise on its measured pixels with ``augment.input_noise_m``). With ``augment``, each item draws
     its augmentation from a generator seeded by ``(seed, epoch, i)``, so a run is reproducible and resumable
     (call :meth:`set_epoch`). With ``cache``, each frame's windowed image
@@ -88,7 +89,7 @@ class RangePairDataset(Dataset):
 
     def __init__(self, files: Sequence["str | Path"], sensor: Sensor, *, factor: int = 4, offset: int = 0,
                  augment: Augment | None = None, range_window: tuple[float, float] | None = None,
-                 seed: int = 0, columns: int | None = None, cache: bool = False):
+                 seed: int = 0, columns: int | None = None, cache: bool = False, encoding: str = "log"):
         if not files:
             raise ValueError("RangePairDataset needs at least one file")
         if sensor.beams % factor:
@@ -96,6 +97,7 @@ class RangePairDataset(Dataset):
         self.files = [Path(f) for f in files]
         self.sensor, self.factor, self.offset = sensor, factor, offset
         self.augment, self.range_window, self.seed, self.columns = augment, range_window, seed, columns
+        self.encoding = check_encoding(encoding)
         self.epoch = 0
         self._cache: dict[int, np.ndarray] | None = {} if cache else None
 
@@ -124,7 +126,7 @@ class RangePairDataset(Dataset):
             image = self.augment(image, rng)
             if self.augment.input_noise_m:
                 low_m = self.augment.noise(downsample(image, self.factor, self.offset), rng)
-        high = torch.from_numpy(to_network(image))[None]
+        high = torch.from_numpy(to_network(image, self.encoding))[None]
         if low_m is None:
             return downsample(high, self.factor, self.offset).contiguous(), high
-        return torch.from_numpy(to_network(low_m))[None], high
+        return torch.from_numpy(to_network(low_m, self.encoding))[None], high

@@ -79,6 +79,8 @@ class DataConfig:
     (metres) empties pixels outside it in inputs and targets (FLASH: 2-80 m); null keeps everything.
     ``val_frames`` caps the validation set (its first frames). ``batch_size`` is per process. ``cache`` keeps every
     frame in memory after its first read (small data sets; needs ``workers: 0``, whose process lives on).
+    ``encoding``: the network space of the ranges, ``log`` = ``log1p(r/80)`` (TULIP/FLASH) or ``linear`` = ``r/100``
+    (LiDAR-SR); stored in the checkpoint, so inference encodes the same way.
     """
 
     root: str | None = None
@@ -95,6 +97,7 @@ class DataConfig:
     val_frames: int | None = None
     cache: bool = False
     simulate: SimulateConfig | None = None
+    encoding: Literal["log", "linear"] = "log"
 
     def __post_init__(self) -> None:
         lists = self.train_list is not None, self.val_list is not None
@@ -154,7 +157,8 @@ class TrainConfig:
 
     ``epochs`` sets the schedule; ``max_steps`` (optional) stops earlier. ``amp`` (CUDA only; ignored with a
     warning on CPU) autocasts to bf16 or fp16 (fp16 with a GradScaler). ``loss``: ``l1_log`` is L1 on
-    ``log1p(r/80)`` (TULIP/FLASH), ``l1_m`` L1 in metres; ``mask_empty`` averages over non-empty target pixels
+    ``log1p(r/80)`` (TULIP/FLASH; needs ``data.encoding: log``), ``l1_m`` L1 in metres (with ``data.encoding:
+    linear`` LiDAR-SR's L1 on ``r/100``, times 100); ``mask_empty`` averages over non-empty target pixels
     only. ``grad_clip``: max global grad norm (null: none). ``val_every``: validate every N epochs (and after the
     last; 0: never). ``val_baseline``: a parameter-free model (e.g. ``bicubic``) validated once at the start, for
     reference. ``keep_last_n``: per-epoch weight files kept besides ``last`` and ``best``.
@@ -199,6 +203,8 @@ class Config:
         s = self.schedule
         _check(s.name != "tulip" or s.warmup_epochs < self.train.epochs, "schedule.warmup_epochs",
                f"the tulip schedule needs warmup_epochs < train.epochs ({self.train.epochs})")
+        _check(self.train.loss != "l1_log" or self.data.encoding == "log", "train.loss",
+               "l1_log is L1 on log1p(r/80); with data.encoding=linear use l1_m (LiDAR-SR's L1 on r/100, x100)")
 
 
 def _type_name(tp: Any) -> str:

@@ -148,7 +148,8 @@ def build_data(cfg: Config, out: Path, info: DistInfo) -> tuple[DataLoader, Data
     val_files = val_files[: d.val_frames]
     if len(val_files) < info.world:
         raise TrainingError(f"{len(val_files)} validation frame(s) for {info.world} processes; need one each")
-    common = dict(sensor=sensor, factor=d.factor, range_window=d.range_window, seed=cfg.train.seed, cache=d.cache)
+    common = dict(sensor=sensor, factor=d.factor, range_window=d.range_window, seed=cfg.train.seed, cache=d.cache,
+                  encoding=d.encoding)
     train_ds = RangePairDataset(train_files, augment=Augment(**dataclasses.asdict(d.augment)), **common)
     val_ds = Subset(RangePairDataset(val_files, **common), range(info.rank, len(val_files), info.world))
     sampler = DistributedSampler(train_ds, num_replicas=info.world, rank=info.rank, shuffle=True,
@@ -175,11 +176,12 @@ def param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
     return [{"params": decay, "weight_decay": weight_decay}, {"params": plain, "weight_decay": 0.0}]
 
 
-def loss_fn(pred: torch.Tensor, target: torch.Tensor, kind: str, mask_empty: bool) -> torch.Tensor:
-    """L1 between network-space images ``(B, 1, H, W)``: on ``log1p(r/80)`` (``l1_log``) or in metres (``l1_m``);
-    with ``mask_empty`` only over pixels where the target has a return."""
+def loss_fn(pred: torch.Tensor, target: torch.Tensor, kind: str, mask_empty: bool,
+            encoding: str = "log") -> torch.Tensor:
+    """L1 between network-space images ``(B, 1, H, W)``: on ``log1p(r/80)`` (``l1_log``) or in metres (``l1_m``,
+    decoded with ``encoding``); with ``mask_empty`` only over pixels where the target has a return."""
     if kind == "l1_m":
-        pred, target = from_network(pred), from_network(target)
+        pred, target = from_network(pred, encoding), from_network(target, encoding)
     err = (pred - target).abs()
     if not mask_empty:
         return err.mean()
@@ -189,7 +191,7 @@ def loss_fn(pred: torch.Tensor, target: torch.Tensor, kind: str, mask_empty: boo
 
 @torch.no_grad()
 def validate(model: nn.Module, loader: DataLoader, sensor: Sensor, factor: int, info: DistInfo,
-             autocast: contextlib.AbstractContextManager) -> dict[str, float]:
+             autocast: contextlib.AbstractContextManager, encoding: str = "log") -> dict[str, float]:
     """Mean per-frame metrics (:func:`flashsr.metrics.evaluate_frame`, TULIP protocol) over all ranks' frames."""
     model.eval()
     frames = []
@@ -198,7 +200,7 @@ def validate(model: nn.Module, loader: DataLoader, sensor: Sensor, factor: int, 
             pred = model(low.to(info.device, non_blocking=True))
         with warnings.catch_warnings():  # NaN (e.g. an empty range bin) is expected; aggregate() skips it
             warnings.simplefilter("ignore", UndefinedMetricWarning)
-            for p, g in zip(from_network(pred.float()).cpu(), from_network(high)):
+            for p, g in zip(from_network(pred.float(), encoding).cpu(), from_network(high, encoding)):
                 frames.append(evaluate_frame(p[0], g[0], sensor, "tulip", factor))
     model.train()
     return aggregate(f for rank_frames in distributed.all_gather_objects(frames, info) for f in rank_frames)["mean"]
@@ -321,7 +323,7 @@ def _train(cfg: Config, resume: bool, info: DistInfo) -> dict[str, Any]:
 
     if t.val_baseline and not resume:
         baseline = validate(create_model(t.val_baseline, upscale=cfg.data.factor), val_loader, sensor,
-                            cfg.data.factor, info, autocast)
+                            cfg.data.factor, info, autocast, cfg.data.encoding)
         if main:
             log.write({"step": 0, "epoch": 0, "baseline": t.val_baseline,
                        **{f"baseline_{k}": v for k, v in baseline.items()}})
@@ -329,7 +331,8 @@ def _train(cfg: Config, resume: bool, info: DistInfo) -> dict[str, Any]:
     halt = os.environ.get("FLASHSR_TEST_HALT_AT")
     t0 = time.perf_counter() - elapsed
     meta = {"model": cfg.model.name, "model_kwargs": cfg.model.kwargs, "sensor": sensor.to_dict(),
-            "factor": cfg.data.factor, "range_window": cfg.data.range_window, "flashsr_version": flashsr.__version__}
+            "factor": cfg.data.factor, "range_window": cfg.data.range_window, "encoding": cfg.data.encoding,
+            "flashsr_version": flashsr.__version__}
     epochs_done = start_epoch
     for epoch in range(start_epoch, t.epochs):
         if step >= max_steps:
@@ -349,7 +352,7 @@ def _train(cfg: Config, resume: bool, info: DistInfo) -> dict[str, Any]:
             if pred.shape != high.shape:
                 raise TrainingError(f"model {cfg.model.name!r} maps {tuple(low.shape)} to {tuple(pred.shape)}, "
                                     f"targets are {tuple(high.shape)}: check data.factor against its upscale")
-            loss = loss_fn(pred.float(), high, t.loss, t.mask_empty)
+            loss = loss_fn(pred.float(), high, t.loss, t.mask_empty, cfg.data.encoding)
             if not torch.isfinite(loss):
                 kept = f"last good checkpoint: {out}/last{ckpt.WEIGHTS} (epoch {epoch})" if epoch else \
                     "no checkpoint was written yet"
@@ -379,7 +382,7 @@ def _train(cfg: Config, resume: bool, info: DistInfo) -> dict[str, Any]:
         epochs_done, val = epoch + 1, {}
         if t.val_every and (epochs_done % t.val_every == 0 or step >= max_steps):
             distributed.sync_buffers(raw, info)
-            val = last_val = validate(raw, val_loader, sensor, cfg.data.factor, info, autocast)
+            val = last_val = validate(raw, val_loader, sensor, cfg.data.factor, info, autocast, cfg.data.encoding)
             if main:
                 log.write({"step": step, "epoch": epochs_done, **{f"val_{k}": v for k, v in val.items()},
                            "time": time.perf_counter() - t0})

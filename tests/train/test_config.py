@@ -50,6 +50,8 @@ def test_round_trip(tmp_path):
     (["data.range_window=[80, 2]"], "data.range_window: need 0 <= min < max"),
     (["data.augment=5"], "data.augment: expected a mapping"),
     (["data.augment.input_noise_m=-0.03"], "data.augment.input_noise_m: must be >= 0"),
+    (["data.encoding=linear"], "train.loss: l1_log is L1 on log1p(r/80); with data.encoding=linear use l1_m"),
+    (["data.encoding=sqrt"], "data.encoding: expected one of ['log', 'linear']"),
     (["schedule.warmup_epochs=700"], "schedule.warmup_epochs: the tulip schedule needs warmup_epochs < train.epochs"),
     (["data.sensor=nope"], "data.sensor: unknown sensor 'nope'"),
     (["data.sensor={name: s, beams: 16}"], "data.sensor: sensor 's': give either elevations_deg or both"),

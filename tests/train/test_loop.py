@@ -47,6 +47,25 @@ def test_outputs(finished_run):
     assert read_meta(out / "last.safetensors")["epoch"] == 2
 
 
+def test_linear_encoding_travels_to_inference(tiny_root, tmp_path):
+    """LiDAR-SR's r/100 network space: the dataset encodes with it, the checkpoint records it, inference uses it."""
+    from flashsr.infer import Upsampler
+
+    out = tmp_path / "linear"
+    data = tiny_config(tiny_root, out, epochs=2, loss="l1_m")
+    data["data"]["encoding"] = "linear"
+    summary = train(config_from_dict(data))
+    assert math.isfinite(summary["best_mae"]) and summary["best_mae"] < 80
+    assert read_meta(out / "best.safetensors")["encoding"] == "linear"
+    up = Upsampler.from_checkpoint(out / "best.safetensors")
+    assert up.encoding == "linear"
+    low = torch.full((1, 4, 64), 20.0)
+    seen = []
+    up.model.register_forward_pre_hook(lambda m, args: seen.append(args[0]))
+    up.predict_raw(low)
+    torch.testing.assert_close(seen[0], torch.full((1, 1, 4, 64), 0.2))  # 20 m in, 0.2 to the network
+
+
 def test_metrics_log_has_per_step_lr_and_validation(finished_run):
     cfg, summary = finished_run
     logs = records(Path(cfg.train.out_dir))
@@ -96,9 +115,9 @@ def test_full_disk_fails_before_training(tiny_root, tmp_path, monkeypatch):
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny_root, tmp_path, monkeypatch):
     calls = []
 
-    def poisoned(pred, target, kind, mask_empty):
+    def poisoned(*args):
         calls.append(1)
-        loss = loss_fn(pred, target, kind, mask_empty)
+        loss = loss_fn(*args)
         return loss * math.nan if len(calls) == 6 else loss  # step 2 of epoch 2
 
     monkeypatch.setattr(loop, "loss_fn", poisoned)
