@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("flashsr.train.cli", "train a model from a YAML config (CPU, GPU, torchrun DDP)"),
     "evaluate": ("flashsr.evaluate", "evaluate models on a dataset (paper metrics, both protocols)"),
     "upsample": ("flashsr.commands.upsample", "up-sample scans with a model (files or folders)"),
+    "figure": ("flashsr.commands.figure", "draw a comparison figure of models on one scan (needs matplotlib)"),
     "export": ("flashsr.export", "export a model to ONNX or TorchScript and check parity"),
     "benchmark": ("flashsr.bench", "latency benchmark (eager, compiled, onnxruntime)"),
     "models": ("flashsr.commands.models", "list registered models with their parameter counts"),

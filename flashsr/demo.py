@@ -3,18 +3,17 @@
 1. simulate a fresh test sequence (HDL-64E beams; a seed the shipped weights never saw in training);
 2. evaluate FLASH (``flash_tiny`` with the shipped weights, trained on simulated scans by
    ``configs/flash_tiny_sim.yaml``) against the bicubic and nearest baselines under both protocols;
-3. up-sample one scan from 16 to 64 beams and write the point clouds and range-image pictures;
+3. up-sample one scan from 16 to 64 beams, write the point clouds and a comparison figure;
 4. where the real KITTI scans are found (``FLASHSR_REAL_DATA``), score the same models on them too.
 
-Each step is the sub-command a user would run (``simulate``, ``evaluate``, ``upsample``); the demo only chains them.
+Each step is the sub-command a user would run (``simulate``, ``evaluate``, ``upsample``, ``figure``); the demo
+only chains them.
 """
 from __future__ import annotations
 
 import argparse
 import os
 from pathlib import Path
-
-import numpy as np
 
 from flashsr.data.layouts import find_scans
 
@@ -38,24 +37,6 @@ def _step(title: str, argv: list[str]) -> None:
         raise SystemExit(f"flashsr demo: step '{title}' failed with exit code {code}")
 
 
-def _pictures(scan: Path, model: str, out: Path) -> None:
-    """PNG range images of one scan: the 16-beam input, the prediction and the 64-beam ground truth."""
-    from flashsr.data.dataset import load_range_image
-    from flashsr.infer import Upsampler
-    from flashsr.projection import downsample
-    from flashsr.viz import save_range_png
-
-    up = Upsampler.load(model)
-    gt = load_range_image(scan, up.sensor)
-    low = downsample(gt, up.factor)
-    pred = up.upsample_image(low)
-    low_full = np.zeros_like(gt)
-    low_full[:: up.factor] = low
-    for name, image in (("input_16", low_full), ("prediction_64", pred), ("ground_truth_64", gt)):
-        save_range_png(out / f"{scan.stem}_{name}.png", image, overwrite=True)
-    print(f"pictures: {out}/{scan.stem}_{{input_16,prediction_64,ground_truth_64}}.png")
-
-
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if args.model == str(WEIGHTS) and not WEIGHTS.is_file():
@@ -70,12 +51,18 @@ def run(args: argparse.Namespace) -> int:
     _step("up-sample one scan (keep every 4th beam, predict the rest)",
           ["upsample", str(first), "-o", str(out / "upsampled"), "--model", args.model, "--drop-beams", "4",
            "--format", "ply", "--overwrite"])
-    _pictures(first, args.model, out / "pictures")
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        print("\n(matplotlib not installed: no figure; pip install 'flashsr[viz]')")
+    else:
+        _step("draw a comparison figure", ["figure", str(first), "--model", args.model, "bicubic", "--out",
+                                            str(out / "figure.png"), "--overwrite"])
     real = Path(os.environ.get("FLASHSR_REAL_DATA", REAL_DEFAULT)) / "kitti-hdl64"
     if real.is_dir():
         _step("evaluate on real KITTI scans", ["evaluate", "--model", models[0], "--compare", *models[1:],
                                                "--data", str(real), "--out", str(out / "eval_kitti")])
     else:
         print(f"\n(real KITTI scans not found at {real}; set FLASHSR_REAL_DATA to score on them)")
-    print(f"\ndemo done: tables in {out}/eval_*/table.md, clouds in {out}/upsampled, pictures in {out}/pictures")
+    print(f"\ndemo done: tables in {out}/eval_*/table.md, clouds in {out}/upsampled, figure {out}/figure.png")
     return 0

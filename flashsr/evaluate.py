@@ -61,11 +61,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="cpu, cuda, cuda:N (metrics run there too)")
 
 
-def predict(upsampler: Upsampler, gt: torch.Tensor, mc_samples: int = 0) -> torch.Tensor:
+def predict(upsampler: Upsampler, gt: torch.Tensor, mc_samples: int = 0) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Raw prediction ``(H, W)`` metres from the measured rows of ``gt`` ``(H, W)`` metres (on the model's
-    device): no 2-80 m window and no copy-back of measured rows, since the protocol applies both after MAE."""
+    device): no 2-80 m window and no copy-back of measured rows, since the protocol applies both after MAE; plus
+    the MC-dropout std ``(H, W)`` metres (None without MC)."""
     low = downsample(gt, upsampler.factor, upsampler.offset)
-    return upsampler.predict_raw(low[None], mc_samples=mc_samples)[0][0]
+    pred, std = upsampler.predict_raw(low[None], mc_samples=mc_samples)
+    return pred[0], None if std is None else std[0]
+
+
+def load_upsamplers(models: list[str], device: str, sensor: str | None) -> tuple[dict[str, Upsampler], Sensor]:
+    """``{spec: Upsampler}`` for checkpoints / registry names and the one sensor they share (``sensor`` when
+    given); ``ValueError`` when the checkpoints were trained for different sensors and none is given."""
+    upsamplers = {m: Upsampler.load(m, device=device, sensor=sensor) for m in models}
+    sensors = {u.sensor for u in upsamplers.values()}
+    if len(sensors) > 1:
+        raise ValueError(f"the models use different sensors ({', '.join(s.name for s in sensors)}); pass --sensor")
+    return upsamplers, sensors.pop()
 
 
 def git_commit() -> str:
@@ -157,7 +169,7 @@ def score(upsamplers: dict[str, Upsampler], files: list[Path], root: Path, senso
     for path in tqdm(files, desc="evaluate", unit="frame"):
         gt = torch.from_numpy(load_range_image(path, sensor)).to(device)
         for name, upsampler in upsamplers.items():
-            pred = predict(upsampler, gt, mc_samples)
+            pred, _ = predict(upsampler, gt, mc_samples)
             for protocol in protocols:
                 try:
                     metrics = evaluate_frame(pred, gt, sensor, protocol, upsampler.factor, voxel_size=voxel_size,
@@ -179,15 +191,10 @@ def run(args: argparse.Namespace) -> int:
         files = find_scans(args.data)[: args.limit]
         if not files:
             raise FileNotFoundError(f"{args.data}: no scan files found")
-        upsamplers = {m: Upsampler.load(m, device=args.device, sensor=args.sensor) for m in models}
-        sensors = {u.sensor for u in upsamplers.values()}
-        if len(sensors) > 1:
-            raise ValueError(f"the models use different sensors ({', '.join(s.name for s in sensors)}); "
-                             "pass --sensor")
+        upsamplers, sensor = load_upsamplers(models, args.device, args.sensor)
     except (ValueError, KeyError, OSError) as e:
         print(f"flashsr evaluate: error: {e}", file=sys.stderr)
         return 2
-    sensor = sensors.pop()
     protocols = PROTOCOLS if args.protocol == "both" else (args.protocol,)
     try:
         scores = score(upsamplers, files, args.data if args.data.is_dir() else args.data.parent, sensor, protocols,

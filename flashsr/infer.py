@@ -191,8 +191,13 @@ class Upsampler:
             raise ValueError(f"expected (h, W) or (B, h, W) range images, got shape {low.shape}")
         pred, std = self.predict_raw(torch.from_numpy(low), mc_samples=mc_samples, max_rel_std=max_rel_std,
                                      mc_batch=mc_batch)
-        pred = clip_range(pred, *self.valid_range).cpu().numpy()
-        pred[:, self.offset::self.factor] = low
+        return self.finish(low, pred, std)
+
+    def finish(self, low_m: np.ndarray, raw: torch.Tensor, std: torch.Tensor | None = None) -> Prediction:
+        """The last step of :meth:`predict`: a raw prediction ``(B, H, W)`` metres (:meth:`predict_raw`) kept
+        within ``valid_range``, with the measured rows of ``low_m`` ``(B, h, W)`` copied back (std 0 there)."""
+        pred = clip_range(raw, *self.valid_range).cpu().numpy()
+        pred[:, self.offset::self.factor] = low_m
         if std is not None:
             std = std.cpu().numpy()
             std[:, self.offset::self.factor] = 0.0

@@ -1,13 +1,19 @@
-"""Pictures of range images: colour mapping and a dependency-free PNG writer."""
+"""Pictures of range images: colour mapping, a dependency-free PNG writer, and comparison figures (matplotlib)."""
 from __future__ import annotations
 
+import io
 import struct
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from flashsr.io import atomic_write
+
+if TYPE_CHECKING:
+    from flashsr.sensors import Sensor
 
 # Anchor colours of a perceptual "turbo"-like map, near (dark blue) to far (dark red).
 _ANCHORS = np.array([[48, 18, 59], [70, 131, 248], [27, 208, 213], [97, 252, 108], [210, 233, 53],
@@ -44,4 +50,84 @@ def save_range_png(path: "str | Path", range_m: np.ndarray, *, max_range: float 
     rgb = np.repeat(colorize(range_m, max_range), row_scale, axis=0)
     with atomic_write(path, overwrite=overwrite) as f:
         f.write(encode_png(rgb))
+    return Path(path)
+
+
+@dataclass
+class Panel:
+    """One model's row pair in :func:`comparison_figure`: its prediction ``(H, W)`` metres (measured rows copied
+    back), a title (e.g. name and metrics) and optionally its MC-dropout std ``(H, W)`` metres."""
+
+    title: str
+    range_m: np.ndarray
+    std_m: np.ndarray | None = None
+
+
+def comparison_figure(path: "str | Path", gt_m: np.ndarray, panels: list[Panel], *, factor: int, offset: int = 0,
+                      sensor: "Sensor | None" = None, bev_m: float = 30.0, max_range: float = 80.0,
+                      error_max_m: float = 2.0, title: str = "", overwrite: bool = False) -> Path:
+    """A qualitative comparison figure (matplotlib, ``pip install flashsr[viz]``), format from the suffix of
+    ``path`` (``.png``, ``.pdf``, ``.svg``), written atomically.
+
+    Rows, top to bottom: the input (rows ``offset::factor`` of ``gt_m``, the other rows empty), the ground truth
+    ``(H, W)`` metres, then per panel its prediction, its absolute error ``|pred - gt|`` on pixels where both have
+    a return (0 to ``error_max_m``; black where either is empty) and its MC std when given. Range images use
+    :func:`colorize`'s map, row 0 at the bottom, each beam drawn two pixels tall. The panel title's text before
+    its first ``:`` names the model in the other titles. With ``sensor``, a last row shows top-down views (x forward,
+    within ``bev_m`` metres) of the ground-truth and predicted clouds, coloured by height.
+    """
+    import matplotlib
+    from matplotlib.figure import Figure
+
+    from flashsr.projection import unproject
+
+    gt = np.asarray(gt_m, dtype=np.float32)
+    low = np.zeros_like(gt)
+    low[offset::factor] = gt[offset::factor]
+    rows: list[tuple[str, np.ndarray, str]] = [
+        (f"input: {gt.shape[0] // factor} of {gt.shape[0]} beams", low, "range"), ("ground truth", gt, "range")]
+    for panel in panels:
+        pred = np.asarray(panel.range_m, dtype=np.float32)
+        both = (pred > 0) & (gt > 0)
+        error = np.where(both, np.abs(pred - gt), np.nan)
+        name = panel.title.split(":")[0]
+        rows += [(panel.title, pred, "range"), (f"{name}: |error|, 0-{error_max_m:g} m", error, "error")]
+        if panel.std_m is not None:
+            rows.append((f"{name}: MC-dropout std, 0-1 m", np.where(pred > 0, panel.std_m, np.nan), "std"))
+    clouds = [("ground truth", gt)] + [(p.title.split(":")[0], np.asarray(p.range_m)) for p in panels]
+    h, w = gt.shape
+    image_h = 2 * h / w * 12  # inches per range image at 12 inches wide, each beam row drawn twice as tall
+    bev = sensor is not None
+    fig = Figure(figsize=(12, len(rows) * (image_h + 0.35) + (12 / len(clouds) + 0.4 if bev else 0)),
+                 layout="constrained")
+    grid = fig.add_gridspec(len(rows) + bev, len(clouds),
+                            height_ratios=[image_h + 0.35] * len(rows) + ([12 / len(clouds)] if bev else []))
+    for i, (label, image, kind) in enumerate(rows):
+        ax = fig.add_subplot(grid[i, :])
+        if kind == "range":
+            ax.imshow(colorize(image, max_range), aspect=2, interpolation="nearest")
+        else:  # NaN (no return on either side) drawn black
+            cmap = matplotlib.colormaps["magma" if kind == "error" else "viridis"].with_extremes(bad="black")
+            ax.imshow(image[::-1], cmap=cmap, vmin=0, vmax=error_max_m if kind == "error" else 1.0, aspect=2,
+                      interpolation="nearest")
+        ax.set_title(label, fontsize=9, loc="left")
+        ax.set_axis_off()
+    if bev:
+        for j, (label, image) in enumerate(clouds):
+            xyz = unproject(image, sensor)
+            near = (np.abs(xyz[:, 0]) < bev_m) & (np.abs(xyz[:, 1]) < bev_m)
+            ax = fig.add_subplot(grid[len(rows), j])
+            ax.scatter(-xyz[near, 1], xyz[near, 0], c=xyz[near, 2], s=0.4, cmap="turbo", vmin=-2.5, vmax=1.5,
+                       linewidths=0, rasterized=True)
+            ax.set_xlim(-bev_m, bev_m)
+            ax.set_ylim(-bev_m, bev_m)
+            ax.set_aspect("equal")
+            ax.set_title(f"{label}: {int(near.sum()):,} points", fontsize=9)
+            ax.tick_params(labelsize=7)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    buf = io.BytesIO()
+    fig.savefig(buf, format=Path(path).suffix.lstrip(".").lower() or "png", dpi=150)
+    with atomic_write(path, overwrite=overwrite) as f:
+        f.write(buf.getvalue())
     return Path(path)

@@ -23,7 +23,6 @@ def test_demo_end_to_end(tmp_path):
     # trained on seed-0 simulated streets, scored on an unseen seed: the learned model must beat interpolation
     assert mae[str(WEIGHTS)] < mae["bicubic"]
     assert (out / "upsampled" / "000000.ply").stat().st_size > 0
-    assert {p.name for p in (out / "pictures").iterdir()} == {
-        "000000_input_16.png", "000000_prediction_64.png", "000000_ground_truth_64.png"}
+    assert (out / "figure.png").read_bytes()[:4] == b"\x89PNG"
     # re-running resumes the simulation and replaces only the demo's own outputs
     assert main(["demo", "--out", str(out)]) == 0

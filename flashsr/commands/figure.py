@@ -1,0 +1,83 @@
+"""``flashsr figure SCAN --model M [M ...] --out FIG.png``: a qualitative comparison figure of one high-res scan.
+
+The models see rows ``offset::factor`` of the scan's range image (as ``flashsr evaluate`` does) and are drawn
+with the ground truth, their error maps, their MC-dropout std (``--mc-samples``, models with dropout only) and
+top-down views of the clouds; each title carries the frame's metrics under ``--protocol``, the numbers
+``flashsr evaluate`` gives for this frame. Needs matplotlib (``pip install 'flashsr[viz]'``).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+from flashsr.data.dataset import load_range_image
+from flashsr.evaluate import load_upsamplers, predict
+from flashsr.io import same_file
+from flashsr.metrics import PROTOCOLS, evaluate_frame
+from flashsr.models.mc_dropout import dropout_layers
+from flashsr.projection import downsample
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scan", type=Path, help="a high-res scan (.bin, .pcd.bin, .pcd, .ply, .npy range image)")
+    p.add_argument("--model", nargs="+", required=True, metavar="MODEL",
+                   help="checkpoints (.safetensors, official .pth) or registry names, drawn in this order")
+    p.add_argument("--out", required=True, type=Path, help="output figure; format from the suffix (.png, .pdf, .svg)")
+    p.add_argument("--sensor", default=None, help="sensor name or YAML (default: the checkpoints', else kitti-tulip)")
+    p.add_argument("--protocol", choices=PROTOCOLS, default="valid", help="metrics in the titles (default valid)")
+    p.add_argument("--mc-samples", type=int, default=0, metavar="N",
+                   help="MC-dropout passes for the models that have dropout (adds their std map; 0: off)")
+    p.add_argument("--bev", type=float, default=30.0, metavar="M",
+                   help="half-width of the top-down views, metres (0: no top-down views)")
+    p.add_argument("--max-range", type=float, default=80.0, help="range of the colour map, metres")
+    p.add_argument("--error-max", type=float, default=2.0, help="top of the error colour map, metres")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        print("flashsr figure: error: needs matplotlib: pip install 'flashsr[viz]'", file=sys.stderr)
+        return 2
+    from flashsr.viz import Panel, comparison_figure
+
+    if same_file(args.out, args.scan):
+        print(f"flashsr figure: error: {args.out} is the input scan; refusing to overwrite it", file=sys.stderr)
+        return 2
+    if args.out.exists() and not args.overwrite:
+        print(f"flashsr figure: error: {args.out} exists; pass --overwrite to replace it", file=sys.stderr)
+        return 2
+    try:
+        upsamplers, sensor = load_upsamplers(list(dict.fromkeys(args.model)), args.device, args.sensor)
+        placements = {(u.factor, u.offset) for u in upsamplers.values()}
+        if len(placements) > 1:
+            raise ValueError(f"the models keep different input rows (factor, offset) {sorted(placements)}")
+        gt = torch.from_numpy(load_range_image(args.scan, sensor)).to(args.device)
+    except (ValueError, KeyError, OSError) as e:
+        print(f"flashsr figure: error: {e}", file=sys.stderr)
+        return 2
+    (factor, offset), = placements
+    panels = []
+    for spec, up in upsamplers.items():
+        mc = args.mc_samples if args.mc_samples and dropout_layers(up.model) else 0
+        raw, std = predict(up, gt, mc)
+        m = evaluate_frame(raw, gt, sensor, args.protocol, factor)
+        label = f"{Path(spec).parent.name}/{Path(spec).stem}" if Path(spec).is_file() else spec
+        metrics = f"MAE {m['mae']:.3f} m, CD {m['cd']:.3f} m², IoU {m['iou']:.3f}, F1 {m['f1']:.3f}"
+        print(f"{label}: {metrics} ({args.protocol} protocol{f', MC({mc})' if mc else ''})")
+        low = downsample(gt, factor, offset).cpu().numpy()[None]
+        shown = up.finish(low, raw[None], None if std is None else std[None])
+        panels.append(Panel(f"{label}: {metrics}{f', MC({mc}) mean, LiDAR-SR filter' if mc else ''}", shown.range[0],
+                            None if shown.std is None else shown.std[0]))
+    comparison_figure(args.out, gt.cpu().numpy(), panels, factor=factor, offset=offset,
+                      sensor=sensor if args.bev > 0 else None, bev_m=args.bev, max_range=args.max_range,
+                      error_max_m=args.error_max, title=f"{args.scan.name} ({sensor.name}, {args.protocol} protocol)",
+                      overwrite=args.overwrite)
+    print(f"figure: {args.out}")
+    return 0
+
