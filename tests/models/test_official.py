@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from flashsr.models import create_model, load_official
+from flashsr.models.mc_dropout import mc_predict
 from flashsr.models.official import (check_state_dict, export_official, official_state_dict, official_to_ours,
                                      ours_to_official)
 from reference_official import FORWARD, manifest, synth_state_dict
@@ -147,3 +148,16 @@ def test_output_parity_with_spec_transcription(official):
         sd64 = {k: v.double() if v.is_floating_point() else v for k, v in sd.items()}
         out64 = load_quiet(sd64, family).double()(x.double())
         torch.testing.assert_close(out64, FORWARD[family](x.double(), sd64), atol=1e-10, rtol=1e-10)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_official_weights_with_mc_dropout(family):
+    """``dropout=`` adds parameter-free layers: the official file loads strictly, eval output is unchanged, and MC
+    sampling (decoder only, encoder run once) gives samples that differ."""
+    sd = synth(family, False)
+    plain, mc = load_quiet(sd, family), load_quiet(sd, family, dropout=0.1)
+    x = torch.rand(1, 1, 16, 256)
+    with torch.no_grad():
+        torch.testing.assert_close(mc.eval()(x), plain.eval()(x), rtol=0, atol=0)
+    mean, std = mc_predict(mc, x, samples=3, batch=2, seed=0)
+    assert mean.shape == (1, 1, 64, 256) and (std > 0).float().mean() > 0.5
