@@ -45,9 +45,10 @@ def encode_png(rgb: np.ndarray) -> bytes:
 
 
 def save_range_png(path: "str | Path", range_m: np.ndarray, *, max_range: float = 80.0, row_scale: int = 4,
-                   overwrite: bool = False) -> Path:
-    """Write a range image as a PNG, each row repeated ``row_scale`` times so 64 x 1024 stays legible."""
-    rgb = np.repeat(colorize(range_m, max_range), row_scale, axis=0)
+                   row0_bottom: bool = True, overwrite: bool = False) -> Path:
+    """Write a range image as a PNG, each row repeated ``row_scale`` times so 64 x 1024 stays legible; the top
+    beam is drawn at the top (``row0_bottom``: whether row 0 is the lowest beam, ``sensor.row0 == "bottom"``)."""
+    rgb = np.repeat(colorize(range_m, max_range, row0_bottom), row_scale, axis=0)
     with atomic_write(path, overwrite=overwrite) as f:
         f.write(encode_png(rgb))
     return Path(path)
@@ -65,14 +66,16 @@ class Panel:
 
 def comparison_figure(path: "str | Path", gt_m: np.ndarray, panels: list[Panel], *, factor: int, offset: int = 0,
                       sensor: "Sensor | None" = None, bev_m: float = 30.0, max_range: float = 80.0,
-                      error_max_m: float = 2.0, title: str = "", overwrite: bool = False) -> Path:
+                      error_max_m: float = 2.0, row0_bottom: bool = True, title: str = "",
+                      overwrite: bool = False) -> Path:
     """A qualitative comparison figure (matplotlib, ``pip install flashsr[viz]``), format from the suffix of
     ``path`` (``.png``, ``.pdf``, ``.svg``), written atomically.
 
     Rows, top to bottom: the input (rows ``offset::factor`` of ``gt_m``, the other rows empty), the ground truth
     ``(H, W)`` metres, then per panel its prediction, its absolute error ``|pred - gt|`` on pixels where both have
     a return (0 to ``error_max_m``; black where either is empty) and its MC std when given. Range images use
-    :func:`colorize`'s map, row 0 at the bottom, each beam drawn two pixels tall. The panel title's text before
+    :func:`colorize`'s map, the top beam at the top (``row0_bottom`` as in :func:`save_range_png`), each beam
+    drawn two pixels tall. The panel title's text before
     its first ``:`` names the model in the other titles. With ``sensor``, a last row shows top-down views (x forward,
     within ``bev_m`` metres) of the ground-truth and predicted clouds, coloured by height.
     """
@@ -105,10 +108,10 @@ def comparison_figure(path: "str | Path", gt_m: np.ndarray, panels: list[Panel],
     for i, (label, image, kind) in enumerate(rows):
         ax = fig.add_subplot(grid[i, :])
         if kind == "range":
-            ax.imshow(colorize(image, max_range), aspect=2, interpolation="nearest")
+            ax.imshow(colorize(image, max_range, row0_bottom), aspect=2, interpolation="nearest")
         else:  # NaN (no return on either side) drawn black
             cmap = matplotlib.colormaps["magma" if kind == "error" else "viridis"].with_extremes(bad="black")
-            ax.imshow(image[::-1], cmap=cmap, vmin=0, vmax=error_max_m if kind == "error" else 1.0, aspect=2,
+            ax.imshow(image[::-1] if row0_bottom else image, cmap=cmap, vmin=0, vmax=error_max_m if kind == "error" else 1.0, aspect=2,
                       interpolation="nearest")
         ax.set_title(label, fontsize=9, loc="left")
         ax.set_axis_off()

@@ -76,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
                             None if shown.std is None else shown.std[0]))
     comparison_figure(args.out, gt.cpu().numpy(), panels, factor=factor, offset=offset,
                       sensor=sensor if args.bev > 0 else None, bev_m=args.bev, max_range=args.max_range,
-                      error_max_m=args.error_max, title=f"{args.scan.name} ({sensor.name}, {args.protocol} protocol)",
+                      error_max_m=args.error_max, row0_bottom=sensor.row0 == "bottom",
+                      title=f"{args.scan.name} ({sensor.name}, {args.protocol} protocol)",
                       overwrite=args.overwrite)
     print(f"figure: {args.out}")
     return 0

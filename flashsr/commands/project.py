@@ -19,11 +19,12 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if same_file(out, args.scan):
         raise SystemExit(f"{out}: is the input; refusing to overwrite it")
-    image = load_range_image(args.scan, get_sensor(args.sensor), columns=args.columns)
+    sensor = get_sensor(args.sensor)
+    image = load_range_image(args.scan, sensor, columns=args.columns)
     if out.suffix == ".png":
         from flashsr.viz import save_range_png
 
-        save_range_png(out, image, overwrite=args.overwrite)
+        save_range_png(out, image, row0_bottom=sensor.row0 == "bottom", overwrite=args.overwrite)
     else:
         import numpy as np
 
