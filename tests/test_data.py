@@ -1,5 +1,7 @@
 """Datasets: layouts, the pair Dataset, prepare (resumable, skips corrupt files) and split by drive."""
 import json
+import zlib
+
 import numpy as np
 import pytest
 import torch
@@ -31,12 +33,12 @@ def kitti_tree(tmp_path):
         for i in range(3):
             f = root / "raw" / "2011_09_26" / d / "velodyne_points" / "data" / f"{i:010d}.bin"
             f.parent.mkdir(parents=True, exist_ok=True)
-            _cloud(hash((d, i)) % 2**32).tofile(f)
+            _cloud(zlib.crc32(f"{d}/{i}".encode())).tofile(f)  # str hash() differs per process
     for s in ("00", "01"):
         for i in range(3):
             f = root / "odo" / "sequences" / s / "velodyne" / f"{i:06d}.bin"
             f.parent.mkdir(parents=True, exist_ok=True)
-            _cloud(hash((s, i)) % 2**32).tofile(f)
+            _cloud(zlib.crc32(f"{s}/{i}".encode())).tofile(f)
     return root
 
 
@@ -88,8 +90,10 @@ def test_input_noise_on_measured_low_res_pixels_only(kitti_tree):
     r0, r = from_network(low0), from_network(low)
     measured = r0 > 0
     assert torch.equal(r[~measured], r0[~measured]) and (r[measured] > 0).all()  # empty stays empty, and vice versa
-    d = (r - r0)[measured]
-    assert d.std().item() == pytest.approx(0.05, rel=0.1) and abs(d.mean().item()) < 0.005
+    d = (r - r0)[measured].double()
+    n = d.numel()
+    assert n > 500
+    assert d.std().item() == pytest.approx(0.05, rel=5 / (2 * n) ** 0.5) and abs(d.mean().item()) < 5 * 0.05 / n ** 0.5
     assert torch.equal(noisy[0][0], low)  # seeded per (seed, epoch, frame)
     noisy.set_epoch(1)
     assert not torch.equal(noisy[0][0], low)
