@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("flashsr.simulate.cli", "write simulated LiDAR scans (KITTI layout) for any sensor"),
     "train": ("flashsr.train.cli", "train a model from a YAML config (CPU, GPU, torchrun DDP)"),
     "evaluate": ("flashsr.evaluate", "evaluate models on a dataset (paper metrics, both protocols)"),
+    "study": ("flashsr.study", "train variants of a config over seeds, evaluate them, report mean +- std"),
     "upsample": ("flashsr.commands.upsample", "up-sample scans with a model (files or folders)"),
     "figure": ("flashsr.commands.figure", "draw a comparison figure of models on one scan (needs matplotlib)"),
     "export": ("flashsr.export", "export a model to ONNX or TorchScript and check parity"),

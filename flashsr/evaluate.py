@@ -70,7 +70,8 @@ def predict(upsampler: Upsampler, gt: torch.Tensor, mc_samples: int = 0) -> tupl
     return pred[0], None if std is None else std[0]
 
 
-def load_upsamplers(models: list[str], device: str, sensor: str | None) -> tuple[dict[str, Upsampler], Sensor]:
+def load_upsamplers(models: list[str], device: str,
+                    sensor: "Sensor | str | None") -> tuple[dict[str, Upsampler], Sensor]:
     """``{spec: Upsampler}`` for checkpoints / registry names and the one sensor they share (``sensor`` when
     given); ``ValueError`` when the checkpoints were trained for different sensors and none is given."""
     upsamplers = {m: Upsampler.load(m, device=device, sensor=sensor) for m in models}

@@ -21,7 +21,7 @@ _ANCHORS = np.array([[48, 18, 59], [70, 131, 248], [27, 208, 213], [97, 252, 108
 
 
 def colorize(range_m: np.ndarray, max_range: float = 80.0, row0_bottom: bool = True) -> np.ndarray:
-    """``(H, W)`` metres -> ``(H, W, 3)`` uint8 picture; empty pixels black; bottom row drawn last if ``row0_bottom``."""
+    """``(H, W)`` metres -> ``(H, W, 3)`` uint8 picture; empty pixels black; row 0 drawn last if ``row0_bottom``."""
     r = np.asarray(range_m, dtype=np.float64)
     t = np.clip(np.sqrt(np.clip(r, 0, None) / max_range), 0, 1) * (len(_ANCHORS) - 1)
     lo = np.floor(t).astype(int).clip(0, len(_ANCHORS) - 2)
@@ -111,8 +111,8 @@ def comparison_figure(path: "str | Path", gt_m: np.ndarray, panels: list[Panel],
             ax.imshow(colorize(image, max_range, row0_bottom), aspect=2, interpolation="nearest")
         else:  # NaN (no return on either side) drawn black
             cmap = matplotlib.colormaps["magma" if kind == "error" else "viridis"].with_extremes(bad="black")
-            ax.imshow(image[::-1] if row0_bottom else image, cmap=cmap, vmin=0, vmax=error_max_m if kind == "error" else 1.0, aspect=2,
-                      interpolation="nearest")
+            ax.imshow(image[::-1] if row0_bottom else image, cmap=cmap, vmin=0,
+                      vmax=error_max_m if kind == "error" else 1.0, aspect=2, interpolation="nearest")
         ax.set_title(label, fontsize=9, loc="left")
         ax.set_axis_off()
     if bev:

@@ -7,7 +7,8 @@ import yaml
 from flashsr.models import list_models
 from flashsr.train.config import ConfigError, config_from_dict, config_to_dict, dump_config, load_config
 
-CONFIGS = sorted((Path(__file__).resolve().parents[2] / "configs").glob("*.yaml"))
+CONFIGS = sorted(p for p in (Path(__file__).resolve().parents[2] / "configs").glob("*.yaml")
+                 if not p.name.startswith("study_"))  # study files: tests/train/test_study.py
 BASE = {"data": {"root": "/data/kitti"}, "schedule": {"warmup_epochs": 1}}
 
 

@@ -1,0 +1,188 @@
+"""``flashsr study STUDY.yaml --out DIR``: train variants of one config over several seeds, evaluate them all on
+one data set, and report mean and spread per variant (an ablation in one command).
+
+A study file (plain YAML, read once here)::
+
+    base: configs/flash_tiny_sim.yaml       # a training config (relative to the study file, else to the cwd)
+    variants:                               # name -> dotted overrides of the base config
+      flash: {}
+      msf_only: {model.kwargs.fa: false}
+    seeds: [0, 1, 2]                        # train.seed of each run
+    compare: [bicubic]                      # parameter-free baselines scored alongside
+    data: /path/to/scans                    # evaluation scans, or:
+    simulate: {sensor: hdl64e-kitti, sequences: 4, frames: 8, seed: 2026}
+    protocol: tulip                         # tulip | valid
+    overrides: [train.epochs=30]            # applied to every run (also from the command line)
+
+Runs go to ``DIR/<variant>_s<seed>/`` (``flashsr train`` folders: a finished run is reused, a killed one resumed),
+a simulated evaluation set to ``DIR/eval_data/``, the summary to ``DIR/study.md`` and ``DIR/study.json``: per
+variant the mean over seeds of each run's mean metric (its ``best.safetensors`` on every evaluation frame), and
+the sample std over seeds (NaN for one seed); ``study.json`` also holds every run's numbers. Each step is the
+library function the matching sub-command runs (``train``, ``simulate``, ``evaluate``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from flashsr.io import write_text_atomic
+
+METRICS = ("mae", "cd", "iou", "f1")
+
+
+@dataclass
+class Study:
+    """A parsed study file; see the module docstring for the keys."""
+
+    base: Path
+    variants: dict[str, dict[str, Any]]
+    seeds: list[int] = field(default_factory=lambda: [0])
+    compare: list[str] = field(default_factory=list)
+    data: Path | None = None
+    simulate: dict[str, Any] | None = None
+    protocol: str = "tulip"
+    overrides: list[str] = field(default_factory=list)
+
+    def run_overrides(self, variant: str, seed: int, out: Path) -> list[str]:
+        """Dotted ``key=value`` overrides of one run (values written as JSON, which YAML reads back)."""
+        own = [f"{k}={json.dumps(v)}" for k, v in self.variants[variant].items()]
+        return [*self.overrides, *own, f"train.seed={seed}", f"train.out_dir={out / f'{variant}_s{seed}'}"]
+
+
+def read_study(path: "str | Path", extra_overrides: list[str] = ()) -> Study:
+    """Parse and check a study file; errors name the file and the key."""
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as e:
+        raise ValueError(f"{path}: cannot read the study file ({e})") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: a study file is a mapping (base, variants, seeds, ...)")
+    known = {"base", "variants", "seeds", "compare", "data", "simulate", "protocol", "overrides"}
+    if set(raw) - known:
+        raise ValueError(f"{path}: unknown key(s) {sorted(set(raw) - known)}; accepted: {sorted(known)}")
+    if "base" not in raw or not isinstance(raw.get("variants"), dict) or not raw["variants"]:
+        raise ValueError(f"{path}: needs 'base' (a training config) and a non-empty 'variants' mapping")
+    base = Path(raw["base"])
+    if not base.is_absolute() and (path.parent / base).is_file():
+        base = path.parent / base
+    if not base.is_file():
+        raise ValueError(f"{path}: base config {raw['base']} not found")
+    variants = {str(k): dict(v or {}) for k, v in raw["variants"].items()}
+    seeds = raw.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) for s in seeds):
+        raise ValueError(f"{path}: seeds must be a non-empty list of integers")
+    if ("data" in raw) == ("simulate" in raw):
+        raise ValueError(f"{path}: give exactly one of 'data' (evaluation scans) or 'simulate' (a fresh set)")
+    if raw.get("protocol", "tulip") not in ("tulip", "valid"):
+        raise ValueError(f"{path}: protocol must be 'tulip' or 'valid'")
+    compare = [str(c) for c in raw.get("compare", [])]
+    if set(compare) & set(variants):
+        raise ValueError(f"{path}: {sorted(set(compare) & set(variants))} is both a variant and a baseline")
+    data = Path(raw["data"]) if "data" in raw else None
+    return Study(base, variants, seeds, compare, data, raw.get("simulate"), raw.get("protocol", "tulip"),
+                 [*raw.get("overrides", []), *extra_overrides])
+
+
+def summarise(per_run: dict[str, dict[int, dict[str, float]]]) -> dict[str, dict[str, Any]]:
+    """``{variant: {seed: {metric: run mean}}}`` -> ``{variant: {"seeds": n, metric: mean, metric_std: std}}``."""
+    out = {}
+    for variant, runs in per_run.items():
+        row: dict[str, Any] = {"seeds": len(runs)}
+        for m in METRICS:
+            values = [r[m] for r in runs.values()]
+            row[m] = statistics.fmean(values)
+            row[f"{m}_std"] = statistics.stdev(values) if len(values) > 1 else math.nan
+        out[variant] = row
+    return out
+
+
+def table(summary: dict[str, dict[str, Any]], protocol: str) -> str:
+    """Markdown table: variant, seeds, then ``mean +- std`` per metric."""
+    def cell(row: dict[str, Any], m: str) -> str:
+        std = row.get(f"{m}_std", math.nan)
+        return f"{row[m]:.4f}" + ("" if math.isnan(std) else f" ± {std:.4f}")
+
+    lines = [f"Protocol `{protocol}`; mean over seeds ± sample std over seeds (each seed's value is its run's "
+             "mean over the evaluation frames).", "",
+             "| variant | seeds | MAE (m) | CD (m²) | IoU | F1 |", "|---|---|---|---|---|---|"]
+    lines += [f"| `{name}` | {row['seeds']} | " + " | ".join(cell(row, m) for m in METRICS) + " |"
+              for name, row in summary.items()]
+    return "\n".join(lines) + "\n"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("study", type=Path, help="study YAML (format below; e.g. configs/study_flash_tiny_ablation.yaml)")
+    p.add_argument("--out", required=True, type=Path, help="output folder (runs, eval_data/, study.md, study.json)")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted overrides applied to every run")
+    p.epilog = __doc__.split("\n\n", 1)[1]
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from flashsr.data import find_scans
+    from flashsr.evaluate import load_upsamplers, score
+    from flashsr.metrics import DEFAULT_BINS, aggregate
+    from flashsr.sensors import get_sensor
+    from flashsr.train.config import ConfigError, SimulateConfig, load_config
+    from flashsr.train.loop import TrainingError, simulate_data, train
+
+    try:
+        study = read_study(args.study, args.overrides)
+        configs = {(v, s): load_config(study.base, study.run_overrides(v, s, args.out))
+                   for v in study.variants for s in study.seeds}
+    except (ValueError, ConfigError) as e:
+        print(f"flashsr study: error: {e}", file=sys.stderr)
+        return 2
+    for (variant, seed), cfg in configs.items():
+        out = Path(cfg.train.out_dir)
+        print(f"\n== train {variant}, seed {seed} -> {out}", flush=True)
+        try:
+            train(cfg, resume=(out / "last.safetensors").is_file())
+        except TrainingError as e:
+            print(f"flashsr study: error: {variant} seed {seed}: {e}", file=sys.stderr)
+            return 1
+    data = study.data
+    if data is None:
+        data = args.out / "eval_data"
+        try:
+            if not data.is_dir():
+                simulate_data(SimulateConfig(**study.simulate), data)
+        except (ConfigError, TrainingError, TypeError) as e:
+            print(f"flashsr study: error: simulate {study.simulate}: {e}", file=sys.stderr)
+            return 2
+    files = find_scans(data)
+    if not files:
+        print(f"flashsr study: error: {data}: no scan files found", file=sys.stderr)
+        return 2
+    checkpoints = {(v, s): str(Path(c.train.out_dir) / "best.safetensors") for (v, s), c in configs.items()}
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    sensor = get_sensor(next(iter(configs.values())).data.sensor)  # the runs' sensor, for the baselines too
+    upsamplers, sensor = load_upsamplers([*checkpoints.values(), *study.compare], device, sensor)
+    print(f"\n== evaluate {len(upsamplers)} models on {len(files)} frames of {data}", flush=True)
+    scores = score(upsamplers, files, data if data.is_dir() else data.parent, sensor, (study.protocol,),
+                   device=device, mc_samples=0, voxel_size=0.1, bins=DEFAULT_BINS)
+    means = {name: aggregate(m for model, _, _, m in scores if model == name)["mean"] for name in upsamplers}
+    per_run = {v: {s: means[checkpoints[(v, s)]] for s in study.seeds} for v in study.variants}
+    per_run |= {name: {0: means[name]} for name in study.compare}
+    summary = summarise(per_run)
+    text = table(summary, study.protocol)
+    write_text_atomic(args.out / "study.md", f"# Study {args.study.name}\n\nBase config: {study.base}; "
+                      f"evaluation data: {data} ({len(files)} frames)\n\n{text}")
+    write_text_atomic(args.out / "study.json", json.dumps(
+        {"study": str(args.study), "base": str(study.base), "data": str(data), "frames": len(files),
+         "protocol": study.protocol, "variants": study.variants, "seeds": study.seeds,
+         "runs": {v: {str(s): r for s, r in runs.items()} for v, runs in per_run.items()}, "summary": summary},
+        indent=2, default=float))
+    print("\n" + text + f"\nwrote {args.out}/study.md, study.json")
+    return 0
