@@ -115,9 +115,9 @@ class Upsampler:
         ``.pth``/``.pt`` (``family`` ``"tulip"``/``"flash"``, detected from the key names when None).
 
         A flashsr checkpoint carries its model config, sensor, factor, range encoding (and training
-        ``range_window``, used as ``input_window``); an official one is the KITTI setup: ``kitti-tulip`` sensor, factor 4, and for FLASH the
-        2-80 m input window of its training script. ``sensor`` overrides the stored sensor; ``overrides`` go to
-        ``load_official`` (e.g. ``dropout=0.1`` for MC dropout).
+        ``range_window``, used as ``input_window``); an official one is the KITTI setup: ``kitti-tulip`` sensor,
+        factor 4, and for FLASH the 2-80 m input window of its training script. ``sensor`` overrides the stored
+        sensor; ``overrides`` go to ``load_official`` (e.g. ``dropout=0.1`` for MC dropout).
         """
         path = Path(path)
         if path.suffix == ".safetensors":

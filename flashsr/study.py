@@ -34,6 +34,7 @@ from typing import Any
 import yaml
 
 from flashsr.io import write_text_atomic
+from flashsr.metrics import PROTOCOLS
 
 METRICS = ("mae", "cd", "iou", "f1")
 
@@ -82,8 +83,8 @@ def read_study(path: "str | Path", extra_overrides: list[str] = ()) -> Study:
         raise ValueError(f"{path}: seeds must be a non-empty list of integers")
     if ("data" in raw) == ("simulate" in raw):
         raise ValueError(f"{path}: give exactly one of 'data' (evaluation scans) or 'simulate' (a fresh set)")
-    if raw.get("protocol", "tulip") not in ("tulip", "valid"):
-        raise ValueError(f"{path}: protocol must be 'tulip' or 'valid'")
+    if raw.get("protocol", "tulip") not in PROTOCOLS:
+        raise ValueError(f"{path}: protocol must be one of {PROTOCOLS}")
     compare = [str(c) for c in raw.get("compare", [])]
     if set(compare) & set(variants):
         raise ValueError(f"{path}: {sorted(set(compare) & set(variants))} is both a variant and a baseline")
@@ -108,7 +109,7 @@ def summarise(per_run: dict[str, dict[int, dict[str, float]]]) -> dict[str, dict
 def table(summary: dict[str, dict[str, Any]], protocol: str) -> str:
     """Markdown table: variant, seeds, then ``mean +- std`` per metric."""
     def cell(row: dict[str, Any], m: str) -> str:
-        std = row.get(f"{m}_std", math.nan)
+        std = row[f"{m}_std"]
         return f"{row[m]:.4f}" + ("" if math.isnan(std) else f" ± {std:.4f}")
 
     lines = [f"Protocol `{protocol}`; mean over seeds ± sample std over seeds (each seed's value is its run's "

@@ -75,9 +75,9 @@ def comparison_figure(path: "str | Path", gt_m: np.ndarray, panels: list[Panel],
     ``(H, W)`` metres, then per panel its prediction, its absolute error ``|pred - gt|`` on pixels where both have
     a return (0 to ``error_max_m``; black where either is empty) and its MC std when given. Range images use
     :func:`colorize`'s map, the top beam at the top (``row0_bottom`` as in :func:`save_range_png`), each beam
-    drawn two pixels tall. The panel title's text before
-    its first ``:`` names the model in the other titles. With ``sensor``, a last row shows top-down views (x forward,
-    within ``bev_m`` metres) of the ground-truth and predicted clouds, coloured by height.
+    drawn two pixels tall. A panel title's text before its first ``:`` names the model in the other titles. With
+    ``sensor``, a last row shows top-down views (x forward, within ``bev_m`` metres) of the ground-truth and
+    predicted clouds, coloured by height.
     """
     import matplotlib
     from matplotlib.figure import Figure
@@ -89,15 +89,15 @@ def comparison_figure(path: "str | Path", gt_m: np.ndarray, panels: list[Panel],
     low[offset::factor] = gt[offset::factor]
     rows: list[tuple[str, np.ndarray, str]] = [
         (f"input: {gt.shape[0] // factor} of {gt.shape[0]} beams", low, "range"), ("ground truth", gt, "range")]
-    for panel in panels:
+    names = [panel.title.split(":")[0] for panel in panels]
+    for name, panel in zip(names, panels):
         pred = np.asarray(panel.range_m, dtype=np.float32)
         both = (pred > 0) & (gt > 0)
         error = np.where(both, np.abs(pred - gt), np.nan)
-        name = panel.title.split(":")[0]
         rows += [(panel.title, pred, "range"), (f"{name}: |error|, 0-{error_max_m:g} m", error, "error")]
         if panel.std_m is not None:
             rows.append((f"{name}: MC-dropout std, 0-1 m", np.where(pred > 0, panel.std_m, np.nan), "std"))
-    clouds = [("ground truth", gt)] + [(p.title.split(":")[0], np.asarray(p.range_m)) for p in panels]
+    clouds = [("ground truth", gt)] + [(name, np.asarray(p.range_m)) for name, p in zip(names, panels)]
     h, w = gt.shape
     image_h = 2 * h / w * 12  # inches per range image at 12 inches wide, each beam row drawn twice as tall
     bev = sensor is not None

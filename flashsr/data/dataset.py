@@ -67,7 +67,8 @@ class Augment:
         return np.ascontiguousarray(image)
 
     def noise(self, low_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """``low_m`` (metres, any shape) with ``input_noise_m`` Gaussian noise on its non-empty pixels."""
+        """``low_m`` (metres, any shape) with ``input_noise_m`` Gaussian noise on its non-empty pixels (``low_m``
+        itself, no draw, when the noise is off)."""
         if not self.input_noise_m:
             return low_m
         noisy = low_m + rng.normal(0.0, self.input_noise_m, low_m.shape).astype(np.float32)
@@ -120,13 +121,11 @@ class RangePairDataset(Dataset):
 
     def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
         image = self.range_image(i)
-        low_m = None
         if self.augment is not None:
             rng = np.random.default_rng([self.seed, self.epoch, i])
             image = self.augment(image, rng)
-            if self.augment.input_noise_m:
-                low_m = self.augment.noise(downsample(image, self.factor, self.offset), rng)
-        high = torch.from_numpy(to_network(image, self.encoding))[None]
-        if low_m is None:
-            return downsample(high, self.factor, self.offset).contiguous(), high
-        return torch.from_numpy(to_network(low_m, self.encoding))[None], high
+            low_m = self.augment.noise(downsample(image, self.factor, self.offset), rng)
+        else:
+            low_m = downsample(image, self.factor, self.offset)
+        return (torch.from_numpy(to_network(low_m, self.encoding))[None],
+                torch.from_numpy(to_network(image, self.encoding))[None])

@@ -6,8 +6,9 @@ filters, BN, ReLU) first bring the image to full height; a U-Net with ``levels``
 1x1 conv + ReLU gives the range. Every pooling step is followed by ``Dropout(dropout)``, every decoder concat too
 (paper: 0.25); they are :class:`~flashsr.models.layers.Dropout` modules (an ``nn.Dropout``), off in ``eval()``
 and switched on alone by ``flashsr.models.mc_dropout.mc_predict``, which runs the part before the first dropout
-once per frame (:meth:`LiDARSR.forward_features`). Convs use zero padding, as in the paper. Activations after the head
-are kept channels-last (oneDNN convs with few channels run 2-4x faster so on CPU); weights stay contiguous.
+once per frame (:meth:`LiDARSR.forward_features`). Convs use zero padding, as in the paper. Activations after
+the head are kept channels-last (oneDNN convs with few channels run 2-4x faster so on CPU); weights stay
+contiguous.
 """
 from __future__ import annotations
 
