@@ -190,6 +190,20 @@ def make_call(model: torch.nn.Module, mode: str, x: torch.Tensor, threads: int |
     raise ValueError(f"unknown mode {mode!r}; choose from {MODES}")
 
 
+def model_recipe(spec: str) -> tuple[str, dict[str, Any]]:
+    """``(registered name, kwargs)`` of a registry name, a shipped model's name (its residual base and all) or a
+    flashsr ``.safetensors`` checkpoint: latency depends on the architecture, not on the weights."""
+    from flashsr.models.pretrained import shipped_models, weights_path
+    from flashsr.train.checkpoint import read_meta
+
+    path = Path(spec) if Path(spec).suffix == ".safetensors" else weights_path(spec) if spec in shipped_models() \
+        else None
+    if path is None:
+        return spec, {}
+    meta = read_meta(path)
+    return meta["model"], dict(meta.get("model_kwargs", {}))
+
+
 def build_rows(models: list[str], modes: list[str], x: torch.Tensor, *, mc_samples: int = 0, mc_batch: int = 8,
                mc_dropout: float = 0.1, threads: int | None = None) -> list[Row]:
     """Rows for every model x mode, plus ``+MC(N)`` rows; a row that fails to build carries its error."""
@@ -206,11 +220,13 @@ def build_rows(models: list[str], modes: list[str], x: torch.Tensor, *, mc_sampl
         rows.append(row)
 
     def mc_row(name: str) -> Built:
-        model = create_model(name, dropout=mc_dropout).eval().to(x.device)
+        arch, kwargs = model_recipe(name)
+        model = create_model(arch, **kwargs, dropout=mc_dropout).eval().to(x.device)
         return model, lambda: mc_predict(model, x, samples=mc_samples, batch=mc_batch)
 
     for name in models:
-        model = create_model(name).eval().to(x.device)
+        arch, kwargs = model_recipe(name)
+        model = create_model(arch, **kwargs).eval().to(x.device)
         for mode in modes:
             add(name, name, mode, lambda mode=mode: (model, make_call(model, mode, x, threads)))
         if mc_samples and getattr(model, "learned", True):
@@ -284,13 +300,42 @@ def format_report(stats: list[dict[str, Any]], modes: list[str], machine: dict[s
                  f"{'frames/s':>8} | {'peak MB':>8} | params")
     for s in stats:
         if "time_per_frame_s" not in s:
-            lines.append(f"{s['label']:<{width}} | {s['mode']:<7} | error: {s.get('error')}")
+            lines.append(f"{s['label']:<{width}} | {s['mode']:<7} | error: {s.get('error') or 'no timed run'}")
             continue
         peak = f"{s['peak_mb']:.1f}" if s["peak_mb"] is not None else "-"
         lines.append(f"{s['label']:<{width}} | {s['mode']:<7} | {1000 * s['latency_median_s']:>9.2f} | "
                      f"{1000 * s['latency_p90_s']:>8.2f} | {s['fps']:>7.1f} | {s['throughput_fps']:>8.1f} | "
                      f"{peak:>8} | {s['params']:,}")
     return "\n".join(lines)
+
+
+def parse_device(device: str) -> torch.device:
+    """``"cpu"``, ``"cuda"`` or ``"cuda:N"`` as a device that exists here; ``ValueError`` naming the problem."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(f"unknown device {device!r}; use cpu, cuda or cuda:N") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"unsupported device {device!r}; use cpu, cuda or cuda:N")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {device!r} requested but CUDA is not available")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"device {device!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
+    return dev
+
+
+def _check_counts(*, threads: int | None, mc_dropout: float, **counts: int) -> None:
+    """``ValueError`` unless batch, sizes and repeats are >= 1 and warm-up and MC samples >= 0 (``repeats=0``
+    would time nothing and report rows without numbers)."""
+    for name, value in counts.items():
+        low = 0 if name in ("warmup", "mc_samples") else 1
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
+    if not 0.0 <= mc_dropout < 1.0:
+        raise ValueError(f"mc_dropout must be in [0, 1), got {mc_dropout!r}")
 
 
 def benchmark(models: list[str], modes: list[str], *, device: str = "cpu", batch: int = 1, height: int = 16,
@@ -302,15 +347,17 @@ def benchmark(models: list[str], modes: list[str], *, device: str = "cpu", batch
     """
     if malloc not in ("keep", "default"):
         raise ValueError(f"malloc must be 'keep' or 'default', got {malloc!r}")
+    _check_counts(batch=batch, height=height, width=width, repeats=repeats, warmup=warmup, mc_samples=mc_samples,
+                  mc_batch=mc_batch, threads=threads, mc_dropout=mc_dropout)
+    dev = parse_device(device)
     if malloc == "keep" and (device != "cpu" or not keep_freed_memory()):
         malloc = "default"
-    config = dict(locals())
-    bad = sorted(set(modes) - set(MODES)) + sorted(set(models) - set(list_models()))
+    config = {k: v for k, v in locals().items() if k != "dev"}
+    bad = sorted(set(modes) - set(MODES)) + sorted(m for m in models if model_recipe(m)[0] not in list_models())
     if bad:
         raise ValueError(f"unknown mode(s)/model(s) {bad}; modes: {', '.join(MODES)}; models: flashsr models")
     if threads:
         torch.set_num_threads(threads)
-    dev = torch.device(device)
     x = example_input(batch, height, width).to(dev)
     rows = build_rows(models, modes, x, mc_samples=mc_samples, mc_batch=mc_batch, mc_dropout=mc_dropout,
                       threads=threads)
@@ -320,7 +367,8 @@ def benchmark(models: list[str], modes: list[str], *, device: str = "cpu", batch
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--models", default="flash,tulip", help="comma-separated registry names")
+    p.add_argument("--models", default="flash,tulip",
+                   help="comma-separated registry names, shipped model names or .safetensors checkpoints")
     p.add_argument("--modes", default="eager,onnx", help=f"comma-separated, from {','.join(MODES)}")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
     p.add_argument("--batch", type=int, default=1, help="frames per call")

@@ -9,7 +9,9 @@ any clipping or copy-back, which the protocol does) is scored by :func:`flashsr.
 
 Written atomically into ``--out``: ``metrics.csv`` (one row per frame, model and protocol), ``summary.json``
 (protocols, dataset, models, git commit, sensor, settings, frame count, means and undefined counts) and
-``table.md`` (the paper's layout: Table I overall MAE/CD/IoU/F1, Table II near/far, Table III precision/recall).
+``table.md`` (the paper's layout: Table I overall MAE/CD/IoU/F1, Table II near/far, Table III precision/recall;
+then Table IV, the error by surface class of :mod:`flashsr.surface`, pooled over all frames, once for both
+protocols since it only uses valid ground-truth pixels: ``summary.json`` ``"surface"``).
 """
 from __future__ import annotations
 
@@ -29,9 +31,11 @@ from flashsr import __version__
 from flashsr.data import find_scans, load_range_image
 from flashsr.infer import Upsampler
 from flashsr.io import write_text_atomic
+from flashsr.models.interpolate import BASELINES
 from flashsr.metrics import DEFAULT_BINS, PROTOCOLS, RANGE_WINDOW, aggregate, check_bins, evaluate_frame, metric_name
 from flashsr.projection import downsample
 from flashsr.sensors import Sensor
+from flashsr.surface import CLASSES, EDGE_MIN, SMOOTH_MAX, WITHIN_FRACTION, SurfaceStats, surface_classes
 
 def _bin(text: str) -> tuple[str, tuple[float, float]]:
     try:
@@ -43,7 +47,9 @@ def _bin(text: str) -> tuple[str, tuple[float, float]]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", help="registry name (see `flashsr models`) or checkpoint (.safetensors, official .pth)")
-    p.add_argument("--compare", nargs="+", default=[], metavar="MODEL", help="more models for the same table")
+    p.add_argument("--compare", nargs="*", default=None, metavar="MODEL",
+                   help=f"more models for the same table (default: {BASELINES[0]}, the strongest "
+                        f"interpolation measured on real scans; a bare --compare drops it)")
     p.add_argument("--data", required=True, type=Path, help="folder of scans (KITTI raw/odometry or plain) or a file")
     p.add_argument("--out", required=True, type=Path, help="output folder for metrics.csv, summary.json, table.md")
     p.add_argument("--sensor", default=None,
@@ -59,6 +65,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="range bins [LO, HI) metres (default near:0:30 far:30:60)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
                    help="cpu, cuda, cuda:N (metrics run there too)")
+    p.add_argument("--edge-filter", type=float, default=None, metavar="JUMP",
+                   help="drop predicted pixels between measured rows whose relative range jump exceeds JUMP (e.g. "
+                        "0.5), for every model (the floating-point remedy; default off)")
 
 
 def predict(upsampler: Upsampler, gt: torch.Tensor, mc_samples: int = 0) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -70,11 +79,17 @@ def predict(upsampler: Upsampler, gt: torch.Tensor, mc_samples: int = 0) -> tupl
     return pred[0], None if std is None else std[0]
 
 
-def load_upsamplers(models: list[str], device: str,
-                    sensor: "Sensor | str | None") -> tuple[dict[str, Upsampler], Sensor]:
+def load_upsamplers(models: list[str], device: str, sensor: "Sensor | str | None",
+                    edge_filter: float | None = None) -> tuple[dict[str, Upsampler], Sensor]:
     """``{spec: Upsampler}`` for checkpoints / registry names and the one sensor they share (``sensor`` when
-    given); ``ValueError`` when the checkpoints were trained for different sensors and none is given."""
+    given); ``ValueError`` when the checkpoints were trained for different sensors and none is given.
+    ``edge_filter``: :class:`Upsampler`'s floating-point remedy, for every model."""
     upsamplers = {m: Upsampler.load(m, device=device, sensor=sensor) for m in models}
+    if edge_filter is not None:
+        if not edge_filter > 0:
+            raise ValueError(f"--edge-filter must be > 0, got {edge_filter}")
+        for u in upsamplers.values():
+            u.edge_filter = edge_filter
     sensors = {u.sensor for u in upsamplers.values()}
     if len(sensors) > 1:
         raise ValueError(f"the models use different sensors ({', '.join(s.name for s in sensors)}); pass --sensor")
@@ -159,16 +174,58 @@ def table_markdown(summary: dict) -> str:
         undefined = [f"`{m}` {k}: {n}" for m, r in results.items() for k, n in r["n_undefined"].items() if n]
         if undefined:
             lines += ["", "Frames with an undefined value, excluded from that mean: " + ", ".join(undefined)]
+    lines += surface_markdown(summary)
     return "\n".join(lines) + "\n"
 
 
+#: ``summary.json`` ``"surface_thresholds"``: the class definition of :mod:`flashsr.surface`.
+SURFACE_THRESHOLDS = {"jump": "|r_a - r_b| / min(r_a, r_b) of the bracketing measured rows",
+                      "smooth": f"jump < {SMOOTH_MAX:g}", "mid": f"{SMOOTH_MAX:g} <= jump <= {EDGE_MIN:g}",
+                      "edge": f"jump > {EDGE_MIN:g}", "within": f"|error| <= {WITHIN_FRACTION:g} x gt"}
+
+
+def surface_markdown(summary: dict) -> list[str]:
+    """Table IV of ``summary`` (its ``"surface"``): median, mean |error| and the fraction within 1 %, one table
+    each, a row per surface class and a column per model; ``[]`` without surface results."""
+    surface = summary.get("surface")
+    if not surface:
+        return []
+    models = [m for m in summary["models"] if m in surface]
+    labels = {"smooth": f"smooth (< {SMOOTH_MAX:.0%})", "mid": f"mid ({SMOOTH_MAX:.0%}-{EDGE_MIN:.0%})",
+              "edge": f"edge (> {EDGE_MIN:.0%})"}
+
+    def pixels(cls: str) -> str:
+        counts = list(dict.fromkeys((surface[m][cls]["n"], surface[m][cls]["fraction"]) for m in models))
+        return " / ".join(f"{n:,} ({f:.1%})" if f is not None and not math.isnan(f) else f"{n:,}" for n, f in counts)
+
+    header = ["Class", "pixels"] + [f"`{Path(m).name}`" for m in models]
+    lines = ["", "## Error by surface class (both protocols)", "",
+             f"Predicted pixels (rows not measured) with a valid GT and both bracketing measured rows valid, by the "
+             f"relative range jump between those rows, |r_a - r_b| / min(r_a, r_b); |error| in metres on the "
+             f"prediction the MAE uses (outside {summary['range_window'][0]:g}-{summary['range_window'][1]:g} m "
+             f"set to 0); pixels pooled over all {summary['n_frames']} frames (median of the pooled pixels)."]
+    for title, key in (("Table IV a: median |error| (m)", "median_abs_m"),
+                       ("Table IV b: mean |error| (m)", "mean_abs_m"),
+                       (f"Table IV c: fraction with |error| <= {WITHIN_FRACTION:.0%} of the GT range", "within_1pct")):
+        body = [[labels[c], pixels(c)] + [_number(surface[m][c][key]) for m in models] for c in CLASSES]
+        lines += ["", title, ""] + _markdown(header, body)
+    approx = [f"`{m}` {c}" for m in models for c in CLASSES if not surface[m][c].get("median_exact", True)]
+    if approx:
+        lines += ["", "Median from a 0.1 %-bin histogram (too many pixels to keep): " + ", ".join(approx)]
+    return lines
+
+
 def score(upsamplers: dict[str, Upsampler], files: list[Path], root: Path, sensor: Sensor, protocols: tuple[str, ...],
-          *, device: str, mc_samples: int, voxel_size: float,
-          bins: dict[str, tuple[float, float]]) -> list[tuple[str, str, str, dict[str, float]]]:
-    """``(model, protocol, frame path relative to root, metrics)`` for every frame, model and protocol."""
+          *, device: str, mc_samples: int, voxel_size: float, bins: dict[str, tuple[float, float]],
+          surface: dict[str, SurfaceStats] | None = None) -> list[tuple[str, str, str, dict[str, float]]]:
+    """``(model, protocol, frame path relative to root, metrics)`` for every frame, model and protocol.
+
+    With ``surface`` (``{model: SurfaceStats}``, filled in here), each model's raw prediction is also pooled by
+    surface class (:mod:`flashsr.surface`; once per frame, whatever the protocols)."""
     scores = []
     for path in tqdm(files, desc="evaluate", unit="frame"):
         gt = torch.from_numpy(load_range_image(path, sensor)).to(device)
+        classes = {}  # (factor, offset) -> surface classes of this frame, shared by models that keep the same rows
         for name, upsampler in upsamplers.items():
             pred, _ = predict(upsampler, gt, mc_samples)
             for protocol in protocols:
@@ -178,11 +235,17 @@ def score(upsamplers: dict[str, Upsampler], files: list[Path], root: Path, senso
                 except ValueError as e:
                     raise ValueError(f"{path}, model {name}: {e}") from e
                 scores.append((name, protocol, str(path.relative_to(root)), metrics))
+            if surface is not None:
+                rows = (upsampler.factor, upsampler.offset)
+                if rows not in classes:
+                    classes[rows] = surface_classes(gt, *rows)
+                surface.setdefault(name, SurfaceStats()).add(pred, gt, *rows, classes=classes[rows])
     return scores
 
 
 def run(args: argparse.Namespace) -> int:
-    models = list(dict.fromkeys(([args.model] if args.model else []) + args.compare))
+    compare = list(BASELINES[:1]) if args.compare is None and args.model else args.compare or []
+    models = list(dict.fromkeys(([args.model] if args.model else []) + compare))
     if not models:
         print("flashsr evaluate: error: give --model and/or --compare", file=sys.stderr)
         return 2
@@ -192,14 +255,16 @@ def run(args: argparse.Namespace) -> int:
         files = find_scans(args.data)[: args.limit]
         if not files:
             raise FileNotFoundError(f"{args.data}: no scan files found")
-        upsamplers, sensor = load_upsamplers(models, args.device, args.sensor)
+        upsamplers, sensor = load_upsamplers(models, args.device, args.sensor, args.edge_filter)
     except (ValueError, KeyError, OSError) as e:
         print(f"flashsr evaluate: error: {e}", file=sys.stderr)
         return 2
     protocols = PROTOCOLS if args.protocol == "both" else (args.protocol,)
     try:
+        surface: dict[str, SurfaceStats] = {}
         scores = score(upsamplers, files, args.data if args.data.is_dir() else args.data.parent, sensor, protocols,
-                       device=args.device, mc_samples=args.mc_samples, voxel_size=args.voxel_size, bins=bins)
+                       device=args.device, mc_samples=args.mc_samples, voxel_size=args.voxel_size, bins=bins,
+                       surface=surface)
     except ValueError as e:  # a bad scan file, a model without dropout for MC, a NaN prediction
         print(f"flashsr evaluate: error: {e}", file=sys.stderr)
         return 1
@@ -208,9 +273,11 @@ def run(args: argparse.Namespace) -> int:
         "commit": git_commit(), "flashsr_version": __version__, "sensor": sensor.to_dict(),
         "factor": {m: u.factor for m, u in upsamplers.items()}, "n_frames": len(files),
         "voxel_size": args.voxel_size, "bins": bins, "range_window": list(RANGE_WINDOW),
-        "mc_samples": args.mc_samples,
+        "mc_samples": args.mc_samples, "edge_filter": args.edge_filter,
         "results": {m: {p: aggregate(s for m2, p2, _, s in scores if (m2, p2) == (m, p)) for p in protocols}
                     for m in models},
+        "surface_thresholds": SURFACE_THRESHOLDS,
+        "surface": {m: surface[m].result() for m in models},
     }
     table = table_markdown(summary)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -132,27 +132,88 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
 
 
+def _input_files(spec: str) -> list[Path]:
+    """The file(s) ``--model spec`` reads: the checkpoint itself, or the shipped weights of a model name."""
+    if Path(spec).is_file():
+        return [Path(spec)]
+    from flashsr.models.pretrained import shipped_models, weights_path
+
+    try:
+        return [weights_path(spec)] if spec in shipped_models() else []
+    except (KeyError, ValueError, OSError):
+        return []
+
+
+def same_file(a: Path, b: Path) -> bool:
+    """Whether ``a`` and ``b`` name one file (symlinks resolved; hard links by inode); False if ``b`` is absent."""
+    try:
+        return a.resolve() == b.resolve() or (b.exists() and a.exists() and a.samefile(b))
+    except OSError:
+        return False
+
+
+def check_input_size(model: nn.Module, height: int, width: int) -> None:
+    """Raise ``ValueError`` unless a ``height x width`` input fits ``model`` (its own check, else one forward)."""
+    if hasattr(model, "check_input_size"):
+        model.check_input_size(height, width)
+        return
+    try:
+        with torch.no_grad():
+            model.eval()(example_input(1, height, width))
+    except (ValueError, RuntimeError) as e:
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ValueError(f"input {height}x{width} does not fit this model ({reason})") from None
+
+
 def run(args: argparse.Namespace) -> int:
     from flashsr.infer import Upsampler
 
+    def fail(message: str, code: int = 2) -> int:
+        print(f"error: {message}", file=sys.stderr)
+        return code
+
+    if args.height < 1 or args.width < 1:
+        return fail(f"--height and --width must be >= 1, got {args.height}x{args.width}")
+    if not args.tol > 0:
+        return fail(f"--tol must be > 0, got {args.tol:g}")
     out = Path(args.out or Path(args.model).stem + FORMATS[args.format])
+    # --overwrite replaces an earlier export, never an input (the checkpoint, through a symlink or a hard link)
+    for src in _input_files(args.model):
+        if same_file(src, out):
+            return fail(f"--out {out} is the input model {src}; choose another output file")
+    if out.is_dir():
+        return fail(f"--out {out} is a directory; give a file name, e.g. {out / (Path(args.model).stem + FORMATS[args.format])}")
     if out.exists() and not args.overwrite:
-        print(f"error: {out}: exists; pass --overwrite to replace", file=sys.stderr)
-        return 2
-    model = Upsampler.load(args.model).model
-    data = export(model, args.format, args.height, args.width)
+        return fail(f"{out}: exists; pass --overwrite to replace")
+    if out.parent.exists() and not out.parent.is_dir():
+        return fail(f"--out {out}: {out.parent} is not a directory")
+    try:
+        model = Upsampler.load(args.model).model
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return fail(f"--model {args.model}: {str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}")
+    try:
+        check_input_size(model, args.height, args.width)
+    except ValueError as e:
+        return fail(f"--height {args.height} --width {args.width}: {str(e).splitlines()[0]}")
+    try:
+        data = export(model, args.format, args.height, args.width)
+    except Exception as e:  # noqa: BLE001 - a model that does not trace/export is a failure of the work, not usage
+        return fail(f"{args.format} export failed: {type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''}; "
+                    "not written", 1)
     try:
         diffs = parity(model, data, args.format, args.height, args.width)
     except Exception as e:  # noqa: BLE001 - an exported file that cannot run at some batch size is a failed check
-        print(f"error: the exported model fails to run: {type(e).__name__}: {e}; not written", file=sys.stderr)
-        return 1
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        return fail(f"the exported model fails to run: {type(e).__name__}: {first}; not written", 1)
     worst = max(diffs.values())
     print(f"{args.format} parity vs PyTorch: "
           + ", ".join(f"batch {b}: max abs diff {d:.3g}" for b, d in diffs.items()))
     if not worst < args.tol:
-        print(f"error: max abs diff {worst:.3g} >= {args.tol:g}; not written", file=sys.stderr)
-        return 1
-    with atomic_write(out, overwrite=args.overwrite) as f:
-        f.write(data)
+        return fail(f"max abs diff {worst:.3g} >= {args.tol:g}; not written", 1)
+    try:
+        with atomic_write(out, overwrite=args.overwrite) as f:
+            f.write(data)
+    except OSError as e:
+        return fail(f"{out}: cannot write ({e.strerror or e}); not written", 1)
     print(f"{out}: {len(data) / 1e6:.1f} MB")
     return 0

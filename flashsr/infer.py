@@ -32,9 +32,11 @@ from torch import nn
 
 from flashsr.models import create_model, list_models
 from flashsr.models.mc_dropout import mc_filter, mc_predict
+from flashsr.models.pretrained import shipped_models, weights_path
 from flashsr.projection import (check_encoding, clip_range, from_network, point_rows, project, to_network,
                                 unproject)
 from flashsr.sensors import DEFAULT_SENSOR, Sensor, get_sensor, sensor_from_dict
+from flashsr.surface import edge_pixels
 
 #: Keys that only an official FLASH state dict has (TULIP's has neither).
 _FLASH_KEYS = ("freq_weight", "skip_connections.", "encoder_layers.")
@@ -43,6 +45,19 @@ _FLASH_KEYS = ("freq_weight", "skip_connections.", "encoder_layers.")
 def official_family(keys: Iterable[str]) -> str:
     """``"flash"`` or ``"tulip"`` from the key names of an official state dict (SPEC 3, shared/reference)."""
     return "flash" if any(k in key for key in keys for k in _FLASH_KEYS) else "tulip"
+
+
+class CheckpointError(ValueError):
+    """A file given as a model that is not a loadable checkpoint (the message names the file and the reason)."""
+
+
+def _reason(e: BaseException) -> str:
+    return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+
+
+def is_learned(model: nn.Module) -> bool:
+    """Whether ``model`` has trainable weights (interpolation baselines have none)."""
+    return bool(getattr(model, "learned", True)) and any(True for _ in model.parameters())
 
 
 def model_upscale(model: nn.Module, default: int = 4) -> int:
@@ -80,12 +95,16 @@ class Upsampler:
             FLASH training did this); the measured rows copied to the output stay unfiltered.
         encoding: the model's network space (:func:`flashsr.projection.to_network`): ``"log"`` (TULIP/FLASH and
             every checkpoint that does not say otherwise) or ``"linear"`` (``r/100``, LiDAR-SR's recipe).
+        edge_filter: when set, predicted pixels between two measured rows whose relative range jump
+            (:func:`flashsr.surface.bracket_jump`) exceeds it are dropped (the floating-point remedy; its measured
+            effect is in ``benchmarks/README.md``). None: off.
     """
 
     def __init__(self, model: nn.Module, *, sensor: "Sensor | str | dict" = DEFAULT_SENSOR,
                  factor: int | None = None, offset: int = 0, device: "str | torch.device" = "cpu",
                  amp: bool = False, valid_range: tuple[float, float] = (2.0, 80.0),
-                 input_window: tuple[float, float] | None = None, encoding: str = "log") -> None:
+                 input_window: tuple[float, float] | None = None, encoding: str = "log",
+                 edge_filter: float | None = None) -> None:
         self.device = torch.device(device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device {device!r} requested but CUDA is not available")
@@ -95,6 +114,9 @@ class Upsampler:
         self.offset, self.amp = offset, amp
         self.valid_range, self.input_window = valid_range, input_window
         self.encoding = check_encoding(encoding)
+        if edge_filter is not None and not edge_filter > 0:
+            raise ValueError(f"edge_filter must be a positive relative jump (e.g. 0.5), got {edge_filter}")
+        self.edge_filter = edge_filter
         if not 0 <= offset < self.factor:
             raise ValueError(f"need 0 <= offset < factor, got offset={offset}, factor={self.factor}")
 
@@ -102,10 +124,18 @@ class Upsampler:
 
     @classmethod
     def from_name(cls, name: str, *, device: "str | torch.device" = "cpu", amp: bool = False,
-                  sensor: "Sensor | str | dict" = DEFAULT_SENSOR, **overrides) -> "Upsampler":
-        """A registry model (``"bicubic"``, ``"flash_tiny"``, ...) built with ``overrides``; learned models get
-        their random initial weights (use :meth:`from_checkpoint` for trained ones)."""
-        return cls(create_model(name, **overrides), sensor=sensor, device=device, amp=amp)
+                  sensor: "Sensor | str | dict" = DEFAULT_SENSOR, random_weights: bool = False,
+                  **overrides) -> "Upsampler":
+        """A registry model (``"bicubic"``, ``"flash_tiny"``, ...) built with ``overrides``.
+
+        A learned model built this way has random weights, which predict nonsense: that needs
+        ``random_weights=True`` (tests, timing). Use :meth:`load` for the shipped weights of a name.
+        """
+        model = create_model(name, **overrides)
+        if is_learned(model) and not random_weights:
+            raise ValueError(f"{name!r} built by name has random weights; use Upsampler.load({name!r}) for the "
+                             f"shipped weights or pass random_weights=True")
+        return cls(model, sensor=sensor, device=device, amp=amp)
 
     @classmethod
     def from_checkpoint(cls, path: "str | Path", device: "str | torch.device" = "cpu", amp: bool = False, *,
@@ -114,10 +144,11 @@ class Upsampler:
         """Load a ``.safetensors`` checkpoint written by flashsr's training code, or an official TULIP/FLASH
         ``.pth``/``.pt`` (``family`` ``"tulip"``/``"flash"``, detected from the key names when None).
 
-        A flashsr checkpoint carries its model config, sensor, factor, range encoding (and training
-        ``range_window``, used as ``input_window``); an official one is the KITTI setup: ``kitti-tulip`` sensor,
-        factor 4, and for FLASH the 2-80 m input window of its training script. ``sensor`` overrides the stored
-        sensor; ``overrides`` go to ``load_official`` (e.g. ``dropout=0.1`` for MC dropout).
+        A flashsr checkpoint carries its model config (residual base included), sensor, factor, range encoding
+        (and training ``range_window``, used as ``input_window``); an official one is the KITTI setup:
+        ``kitti-tulip`` sensor, factor 4, and for FLASH the 2-80 m input window of its training script.
+        ``sensor`` overrides the stored sensor; ``overrides`` go to ``load_official`` (e.g. ``dropout=0.1`` for
+        MC dropout). A file that is neither raises :class:`CheckpointError` naming it and the reason.
         """
         path = Path(path)
         if path.suffix == ".safetensors":
@@ -125,14 +156,21 @@ class Upsampler:
 
             if overrides:
                 raise TypeError(f"model overrides {sorted(overrides)} only apply to official .pth checkpoints")
-            model, meta = load_model(path, device=str(device))
+            try:
+                model, meta = load_model(path, device=str(device))
+            except (OSError, ValueError, KeyError, TypeError, RuntimeError) as e:  # safetensors' errors included
+                raise CheckpointError(f"{path}: not a readable flashsr checkpoint ({_reason(e)})") from None
             window = meta.get("range_window")
             return cls(model, sensor=sensor or sensor_from_dict(meta["sensor"]), factor=meta.get("factor"),
                        device=device, amp=amp, input_window=tuple(window) if window else None,
                        encoding=meta.get("encoding", "log"))
         from flashsr.models.official import load_official, read_checkpoint
 
-        checkpoint = read_checkpoint(path)
+        try:
+            checkpoint = read_checkpoint(path)
+        except Exception as e:  # torch.load raises many types: unpickling refused, not a zip, truncated, ...
+            raise CheckpointError(f"{path}: not a safetensors file and not an official checkpoint that loads "
+                                  f"with weights_only=True ({_reason(e)})") from None
         family = family or official_family(checkpoint.get("model", checkpoint))
         return cls(load_official(checkpoint, family, **overrides), sensor=sensor or DEFAULT_SENSOR, factor=4,
                    device=device, amp=amp, input_window=(2.0, 80.0) if family.startswith("flash") else None)
@@ -140,13 +178,24 @@ class Upsampler:
     @classmethod
     def load(cls, spec: "str | Path", *, device: "str | torch.device" = "cpu", amp: bool = False,
              sensor: "Sensor | str | dict | None" = None) -> "Upsampler":
-        """``spec`` is a checkpoint file (:meth:`from_checkpoint`) or a registry name (:meth:`from_name`)."""
+        """``spec``: a checkpoint file (:meth:`from_checkpoint`), the name of a shipped model (its weights,
+        :mod:`flashsr.models.pretrained`) or of a parameter-free baseline (:meth:`from_name`).
+
+        A learned registry name without shipped weights raises ``ValueError`` (it would predict noise).
+        """
         if Path(spec).is_file():
             return cls.from_checkpoint(spec, device=device, amp=amp, sensor=sensor)
-        if str(spec) in list_models():
-            return cls.from_name(str(spec), device=device, amp=amp, sensor=sensor or DEFAULT_SENSOR)
-        raise FileNotFoundError(f"{spec}: neither a checkpoint file nor a registered model "
-                                f"({', '.join(list_models())})")
+        name = str(spec)
+        if name in shipped_models():
+            return cls.from_checkpoint(weights_path(name), device=device, amp=amp, sensor=sensor)
+        if name in list_models():
+            if is_learned(create_model(name)):
+                raise ValueError(f"{name!r} has no shipped weights (shipped: {', '.join(sorted(shipped_models()))}"
+                                 f"); give a checkpoint file from flashsr train")
+            return cls.from_name(name, device=device, amp=amp, sensor=sensor or DEFAULT_SENSOR)
+        raise FileNotFoundError(f"{spec}: neither a checkpoint file nor a model name (shipped: "
+                                f"{', '.join(sorted(shipped_models()))}; baselines: "
+                                f"{', '.join(n for n in list_models() if not is_learned(create_model(n)))})")
 
     # --- range images ------------------------------------------------------------------------------------------
 
@@ -176,7 +225,11 @@ class Upsampler:
         if tuple(pred.shape[-2:]) != (h * self.factor, w):
             raise ValueError(f"model returned {tuple(pred.shape[-2:])} for input {(h, w)}, expected "
                              f"{(h * self.factor, w)} (factor {self.factor})")
-        return pred[:, 0].float(), std
+        pred = pred[:, 0].float()
+        if self.edge_filter is not None:
+            drop = torch.from_numpy(edge_pixels(low_m, self.factor, self.offset, self.edge_filter))
+            pred = pred.masked_fill(drop.to(pred.device), 0.0)
+        return pred, std
 
     def predict(self, low_m: np.ndarray, *, mc_samples: int = 0, max_rel_std: float = 0.03,
                 mc_batch: int = 8) -> Prediction:

@@ -240,7 +240,11 @@ def from_network(y: Array, encoding: str = "log") -> Array:
     """Network space -> metres, the inverse of :func:`to_network` (``80 * expm1(y)`` or ``100 * y``)."""
     linear = check_encoding(encoding) == "linear"
     if isinstance(y, torch.Tensor):
-        return y * LINEAR_SCALE if linear else NETWORK_SCALE * torch.expm1(y)
+        if linear:
+            return y * LINEAR_SCALE
+        if torch.onnx.is_in_onnx_export():  # ONNX has no Expm1; exp - 1 differs by float rounding only
+            return NETWORK_SCALE * (torch.exp(y) - 1)
+        return NETWORK_SCALE * torch.expm1(y)
     v = np.asarray(y, dtype=np.float32)
     return v * np.float32(LINEAR_SCALE) if linear else np.float32(NETWORK_SCALE) * np.expm1(v)
 

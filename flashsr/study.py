@@ -35,6 +35,7 @@ import yaml
 
 from flashsr.io import write_text_atomic
 from flashsr.metrics import PROTOCOLS
+from flashsr.train.config import ConfigError, resolve_config
 
 METRICS = ("mae", "cd", "iou", "f1")
 
@@ -76,7 +77,11 @@ def read_study(path: "str | Path", extra_overrides: list[str] = ()) -> Study:
     if not base.is_absolute() and (path.parent / base).is_file():
         base = path.parent / base
     if not base.is_file():
-        raise ValueError(f"{path}: base config {raw['base']} not found")
+        try:
+            base = resolve_config(base)
+        except ConfigError:
+            raise ValueError(f"{path}: base config {raw['base']} not found (a file, or a shipped config's "
+                             f"name)") from None
     variants = {str(k): dict(v or {}) for k, v in raw["variants"].items()}
     seeds = raw.get("seeds", [0])
     if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) for s in seeds):
@@ -135,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
     from flashsr.evaluate import load_upsamplers, score
     from flashsr.metrics import DEFAULT_BINS, aggregate
     from flashsr.sensors import get_sensor
-    from flashsr.train.config import ConfigError, SimulateConfig, load_config
+    from flashsr.train.config import SimulateConfig, load_config
     from flashsr.train.loop import TrainingError, simulate_data, train
 
     try:

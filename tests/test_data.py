@@ -167,3 +167,23 @@ def test_dataset_cache_reads_each_frame_once(kitti_tree, tmp_path):
     assert torch.equal(cached[0][1], first)
     with pytest.raises(ScanFileError, match="no such file"):
         RangePairDataset([f], S)[0]
+
+
+def test_disk_cache_is_one_shared_stack_equal_to_projecting(kitti_tree, tmp_path):
+    files = find_scans(kitti_tree)[:3]
+    plain = RangePairDataset(files, S, range_window=(2.0, 80.0))
+    disk = RangePairDataset(files, S, range_window=(2.0, 80.0), cache="disk", cache_dir=tmp_path / "c")
+    stacks = list((tmp_path / "c").glob("frames-*.npy"))
+    assert len(stacks) == 1 and not list((tmp_path / "c").glob(".*tmp"))
+    assert np.load(stacks[0], mmap_mode="r").shape == (3, S.beams, S.width)
+    for i in range(3):
+        assert all(torch.equal(a, b) for a, b in zip(plain[i], disk[i]))
+    mtime = stacks[0].stat().st_mtime_ns
+    RangePairDataset(files, S, cache="disk", cache_dir=tmp_path / "c")  # reused, not rebuilt
+    assert stacks[0].stat().st_mtime_ns == mtime
+    copy = tmp_path / "x.bin"
+    copy.write_bytes(files[0].read_bytes())
+    RangePairDataset([copy], S, cache="disk", cache_dir=tmp_path / "c")  # other files: another stack
+    assert len(list((tmp_path / "c").glob("frames-*.npy"))) == 2
+    with pytest.raises(ValueError, match="cache"):
+        RangePairDataset(files, S, cache="ram")

@@ -13,6 +13,7 @@ from flashsr.cli import main
 from flashsr.evaluate import table_markdown
 from flashsr.models import create_model
 from flashsr.sensors import get_sensor
+from flashsr.train.checkpoint import save_weights
 
 SCANS = ["kitti_raw_seqA_0000000000.bin", "kitti_raw_seqA_0000000003.bin"]
 
@@ -76,6 +77,45 @@ def test_baseline_means_are_sane(compared):
 
 @pytest.mark.real
 @pytest.mark.slow
+def test_surface_section_for_every_model(compared, two_scans):
+    """summary.json ``"surface"`` has every model and class, pooled over both frames (the numbers
+    :class:`~flashsr.surface.SurfaceStats` gives for the same predictions), and table.md shows them side by side."""
+    from flashsr.data import load_range_image
+    from flashsr.evaluate import predict
+    from flashsr.infer import Upsampler
+    from flashsr.surface import CLASSES, SurfaceStats
+
+    summary = json.loads((compared / "summary.json").read_text())
+    surface = summary["surface"]
+    assert list(surface) == summary["models"] and summary["surface_thresholds"]["edge"] == "jump > 0.1"
+    for model, classes in surface.items():
+        assert list(classes) == list(CLASSES)
+        assert sum(c["fraction"] for c in classes.values()) == pytest.approx(1.0)
+        for c in classes.values():
+            assert c["n"] > 1000 and c["median_exact"]
+            assert 0 < c["median_abs_m"] < c["mean_abs_m"] < 5 and 0 < c["within_1pct"] < 1
+        assert classes["smooth"]["median_abs_m"] < classes["edge"]["median_abs_m"]
+    assert len({tuple(c["n"] for c in classes.values()) for classes in surface.values()}) == 1  # same pixels
+    sensor = get_sensor()
+    up = Upsampler.load("bilinear", sensor=sensor)
+    pooled = SurfaceStats()
+    for name in SCANS:
+        gt = torch.from_numpy(load_range_image(two_scans / name, sensor))
+        pooled.add(predict(up, gt)[0], gt, up.factor, up.offset)
+    for name, want in pooled.result().items():
+        assert surface["bilinear"][name] == pytest.approx(want)
+    table = (compared / "table.md").read_text()
+    section = table[table.index("## Error by surface class"):]
+    assert "## Protocol" not in section  # once, after both protocols
+    for text in ("median |error|", "mean |error|", "fraction with |error| <= 1%", "| Class | pixels | `bicubic` | "
+                 "`nearest` | `bilinear` |", "| smooth (< 2%) |", "| mid (2%-10%) |", "| edge (> 10%) |"):
+        assert text in section
+    smooth = next(line for line in section.splitlines() if line.startswith("| smooth"))
+    assert f"| {surface['bicubic']['smooth']['median_abs_m']:.4f} |" in smooth
+
+
+@pytest.mark.real
+@pytest.mark.slow
 def test_checkpoint_branch_matches_registry(compared, two_scans, tmp_path):
     from flashsr.train.checkpoint import save_weights
 
@@ -104,13 +144,15 @@ def small_sensor(tmp_path):
 @pytest.mark.real
 def test_mc_dropout_and_custom_bins(two_scans, small_sensor, tmp_path):
     torch.manual_seed(0)
-    out = tmp_path / "mc"
-    assert main(["evaluate", "--model", "lidarsr_tiny", "--data", str(two_scans), "--limit", "1",
+    out, ckpt = tmp_path / "mc", tmp_path / "lidarsr_tiny.safetensors"
+    save_weights(ckpt, create_model("lidarsr_tiny"), {"model": "lidarsr_tiny", "model_kwargs": {},
+                                                      "sensor": get_sensor().to_dict(), "factor": 4})
+    assert main(["evaluate", "--model", str(ckpt), "--data", str(two_scans), "--limit", "1",
                  "--sensor", str(small_sensor), "--mc-samples", "2", "--protocol", "valid",
                  "--bins", "close:0:10", "mid:10:40", "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["mc_samples"] == 2 and summary["sensor"]["name"] == "small" and summary["n_frames"] == 1
-    mean = summary["results"]["lidarsr_tiny"]["valid"]["mean"]
+    mean = summary["results"][str(ckpt)]["valid"]["mean"]
     assert set(mean) >= {"mae_close", "cd_mid", "f1_mid"} and math.isfinite(mean["mae"])
     assert "close MAE" in (out / "table.md").read_text()
 
@@ -118,7 +160,7 @@ def test_mc_dropout_and_custom_bins(two_scans, small_sensor, tmp_path):
 @pytest.mark.real
 @pytest.mark.parametrize("extra, code, message", [
     ([], 2, "give --model"),
-    (["--model", "no_such_model"], 2, "neither a checkpoint file nor a registered model"),
+    (["--model", "no_such_model"], 2, "neither a checkpoint file nor a model name"),
     (["--model", "bicubic", "--mc-samples", "2"], 1, "no dropout layer"),
     (["--model", "bicubic", "--bins", "far:60:30"], 2, "edges"),
 ])
@@ -140,3 +182,10 @@ def test_table_marks_undefined_and_nan():
                "results": {"m": {"valid": {"mean": {"mae": 1.0, "cd_far": math.nan}, "n_undefined": {"cd_far": 2}}}}}
     table = table_markdown(summary)
     assert "| `m` | 1.0000 |" in table and "n/a" in table and "`m` cd_far: 2" in table
+    assert "surface class" not in table  # a summary without surface results (e.g. an older one)
+    nan = {"n": 0, "fraction": 0.0, "median_abs_m": math.nan, "mean_abs_m": math.nan, "within_1pct": math.nan}
+    summary["surface"] = {"m": {"smooth": {"n": 3, "fraction": 1.0, "median_abs_m": 0.5, "mean_abs_m": 0.25,
+                                           "within_1pct": 0.75, "median_exact": False}, "mid": nan, "edge": nan}}
+    table = table_markdown(summary)
+    assert "| smooth (< 2%) | 3 (100.0%) | 0.5000 |" in table and "| edge (> 10%) | 0 (0.0%) | n/a |" in table
+    assert "histogram (too many pixels to keep): `m` smooth" in table

@@ -1,6 +1,7 @@
 """``flashsr figure`` on a real KITTI scan: the figure is written, its numbers are ``flashsr evaluate``'s for that
 frame, MC panels, and refusals."""
 import csv
+import json
 
 import numpy as np
 import pytest
@@ -31,10 +32,14 @@ def test_figure_numbers_are_the_evaluation_numbers(real_data, tmp_path, capsys):
                  "valid", "--out", str(tmp_path / "eval")]) == 0
     with open(tmp_path / "eval" / "metrics.csv") as f:
         rows = {r["model"]: r for r in csv.DictReader(f)}
+    surface = json.loads((tmp_path / "eval" / "summary.json").read_text())["surface"]
     for model in ("bicubic", "nearest"):
         r = rows[model]
         assert (f"{model}: MAE {float(r['mae']):.3f} m, CD {float(r['cd']):.3f} m², IoU {float(r['iou']):.3f}, "
                 f"F1 {float(r['f1']):.3f} (valid protocol)") == printed[model]
+        s = {c: f"{surface[model][c]['median_abs_m']:.3f}" for c in ("smooth", "mid", "edge")}
+        assert (f"{model} by surface: median |error| smooth {s['smooth']}, mid {s['mid']}, edge {s['edge']} m"
+                == printed[f"{model} by surface"])
     # an existing output needs --overwrite; the input is never the output
     assert main(["figure", str(scan), "--model", "bicubic", "--out", str(fig)]) == 2
     assert main(["figure", str(scan), "--model", "bicubic", "--out", str(fig), "--overwrite", "--bev", "0"]) == 0
@@ -53,9 +58,10 @@ def test_figure_with_mc_checkpoint_and_mixed_factors(real_data, tmp_path, capsys
     assert main(["figure", str(scan), "--model", str(ckpt), "bicubic", "--mc-samples", "2", "--bev", "0",
                  "--out", str(fig)]) == 0
     out = capsys.readouterr().out
-    assert "run/best: MAE" in out and "MC(2)" in out and "bicubic: MAE" in out
+    assert "run/best: MAE" in out and "MC(2)" in out and "bicubic: MAE" in out and "run/best by surface: median" in out
     svg = fig.read_text()
     assert "MC-dropout std" in svg and "run/best: |error|" in svg and "bicubic: |error|" in svg
+    assert "median |error| smooth" in svg
     # models that keep different input rows cannot share one input panel
     two = tmp_path / "two.safetensors"
     save_weights(two, create_model("bicubic", upscale=2), {"model": "bicubic", "model_kwargs": {"upscale": 2},

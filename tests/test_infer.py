@@ -47,7 +47,7 @@ def test_low_res_input_equals_drop_beams_path(kitti_scan):
 
 
 def test_tiny_model_keeps_input_bit_exactly(kitti_scan):
-    up = Upsampler.from_name("flash_tiny")
+    up = Upsampler.from_name("flash_tiny", random_weights=True)
     out = up.upsample(kitti_scan, drop_beams=4)
     _check_output(up, up.keep_beams(kitti_scan, SENSOR, 4), out)
 
@@ -56,7 +56,7 @@ def test_upsample_image_copies_measured_rows_and_clips():
     rng = np.random.default_rng(0)
     low = rng.uniform(0.5, 120, (2, 16, 1024)).astype(np.float32)
     low[:, 3, :100] = 0
-    up = Upsampler.from_name("tulip_tiny")
+    up = Upsampler.from_name("tulip_tiny", random_weights=True)
     pred = up.upsample_image(low)
     assert pred.shape == (2, 64, 1024) and pred.dtype == np.float32
     assert np.array_equal(pred[:, ::4], low)
@@ -76,7 +76,7 @@ def test_batches_match_single_frames(kitti_scan):
 
 
 def test_mc_dropout_filters_uncertain_points_and_returns_std(kitti_scan):
-    up = Upsampler.from_name("lidarsr_tiny")
+    up = Upsampler.from_name("lidarsr_tiny", random_weights=True)
     kept = up.keep_beams(kitti_scan, SENSOR, 4)
     torch.manual_seed(0)
     out = up.upsample(kept, mc_samples=4, max_rel_std=0.03, with_std=True)
@@ -122,7 +122,7 @@ def test_from_checkpoint_official_pth(tmp_path):
 
 def test_from_checkpoint_safetensors(tmp_path):
     checkpoint = pytest.importorskip("flashsr.train.checkpoint")
-    model = Upsampler.from_name("tulip_tiny").model
+    model = Upsampler.from_name("tulip_tiny", random_weights=True).model
     meta = {"model": "tulip_tiny", "model_kwargs": {}, "sensor": get_sensor("vlp16").to_dict(), "factor": 4,
             "range_window": [2.0, 80.0]}
     checkpoint.save_weights(tmp_path / "m.safetensors", model, meta)

@@ -170,15 +170,60 @@ def test_property_pixels_hold_their_points(points, name):
     assert np.all(img.range[img.index < 0] == 0)
 
 
+def allowed_column_moves(sensor) -> set[int]:
+    """Columns a pixel may move by under project(unproject(.)): none for the RangeNet azimuth (pixel centres);
+    +1 nominally for the TULIP one, 0 or +2 under float rounding (SPEC 2.1's inverse returns the bin edge
+    ``col + 1`` and ``int()`` truncates toward zero; test_round_trip_within_angular_quantisation)."""
+    return {0} if sensor.azimuth == "rangenet" else {0, 1, 2}
+
+
+def reprojection_moves(image: np.ndarray, sensor) -> tuple[np.ndarray, np.ndarray, np.ndarray, RangeImage]:
+    """Unproject ``image``, project the points (closest wins) and trace every output pixel back to the pixel its
+    point came from: ``(row move, column move (wrapped), source pixel index, result)``."""
+    src_rows, src_cols = np.nonzero(image > 0)
+    out = project(unproject(image, sensor), sensor, order="closest")
+    rows, cols = np.nonzero(out.index >= 0)
+    k = out.index[rows, cols]
+    half = sensor.width // 2
+    return rows - src_rows[k], (cols - src_cols[k] + half) % sensor.width - half, k, out
+
+
+@pytest.mark.parametrize("name", sorted(SENSORS))
+def test_unproject_then_project_puts_every_pixel_back(name):
+    """A known image (every fourth column filled, distinct ranges, so no two points can meet in one pixel):
+    pixel by pixel, each point comes back in its own row, in its own column up to the convention's quantisation,
+    with its range, and none is lost. A shift of unproject's columns or rows fails here."""
+    s = get_sensor(name)
+    rng = np.random.default_rng(0)
+    image = rng.uniform(max(s.min_range, 1.0) + 1, min(s.max_range, 100.0) - 1, (s.beams, s.width))
+    image = image.astype(np.float32)
+    image[:, np.arange(s.width) % 4 != 0] = 0
+    d_row, d_col, k, out = reprojection_moves(image, s)
+    assert len(k) == (image > 0).sum() and len(set(k.tolist())) == len(k)  # every point kept, once
+    assert (d_row == 0).all()
+    assert set(d_col.tolist()) <= allowed_column_moves(s), sorted(set(d_col.tolist()))
+    src = np.argwhere(image > 0)[k]
+    np.testing.assert_allclose(out.range[out.index >= 0], image[src[:, 0], src[:, 1]], rtol=1e-5)
+
+
 @settings(max_examples=30, deadline=None)
-@given(arrays(np.float32, st.tuples(st.integers(1, 200), st.just(3)), elements=finite))
-def test_property_reprojection_is_idempotent(points):
-    """project(unproject(image)) gives the image back for the uniform TULIP convention (pixels are stable)."""
-    img = project(points, TULIP, order="closest").range
-    again = project(unproject(img, TULIP), TULIP, order="closest").range
-    # a pixel's point can fall on a row/column boundary under float32 rounding; allow a tiny fraction to move
-    same = (again == img).mean()
-    assert same > 0.999 or (img > 0).sum() < 5
+@given(arrays(np.float32, st.tuples(st.integers(1, 200), st.just(3)), elements=finite),
+       st.sampled_from(["kitti-tulip", "kitti-rangenet", "os1-64"]))
+def test_property_reprojection_keeps_pixels_in_place(points, name):
+    """project(unproject(image)) on the images of random clouds, checked on the filled pixels only (not a fraction
+    of all pixels, which the empty ones dominate): every point that comes back lands in its pixel's row, within
+    the convention's column quantisation, with its range; a point is only lost to a neighbour within 2 columns
+    of the same row (closest wins)."""
+    s = get_sensor(name)
+    image = project(points, s, order="closest").range
+    d_row, d_col, k, out = reprojection_moves(image, s)
+    assert (d_row == 0).all() and set(d_col.tolist()) <= allowed_column_moves(s)
+    src = np.argwhere(image > 0)
+    np.testing.assert_allclose(out.range[out.index >= 0], image[src[k, 0], src[k, 1]], rtol=1e-5)
+    lost = np.setdiff1d(np.arange(len(src)), k)
+    for r, c in src[lost]:
+        near = np.abs((np.nonzero(image[r] > 0)[0] - c + s.width // 2) % s.width - s.width // 2)
+        assert ((near > 0) & (near <= 2)).any(), (r, c)
 
 
 @settings(max_examples=50, deadline=None)

@@ -2,8 +2,9 @@
 
 The models see rows ``offset::factor`` of the scan's range image (as ``flashsr evaluate`` does) and are drawn
 with the ground truth, their error maps, their MC-dropout std (``--mc-samples``, models with dropout only) and
-top-down views of the clouds; each title carries the frame's metrics under ``--protocol``, the numbers
-``flashsr evaluate`` gives for this frame. Needs matplotlib (``pip install 'flashsr[viz]'``).
+top-down views of the clouds; each title carries the frame's metrics under ``--protocol`` and the median |error|
+by surface class (:mod:`flashsr.surface`, the same under both protocols), the numbers ``flashsr evaluate`` gives
+for this frame. Needs matplotlib (``pip install 'flashsr[viz]'``).
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from flashsr.io import same_file
 from flashsr.metrics import PROTOCOLS, evaluate_frame
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.projection import downsample
+from flashsr.surface import format_medians, surface_classes, surface_stats
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -63,17 +65,20 @@ def run(args: argparse.Namespace) -> int:
         return 2
     (factor, offset), = placements
     panels = []
+    classes = surface_classes(gt, factor, offset)
     for spec, up in upsamplers.items():
         mc = args.mc_samples if args.mc_samples and dropout_layers(up.model) else 0
         raw, std = predict(up, gt, mc)
         m = evaluate_frame(raw, gt, sensor, args.protocol, factor)
         label = f"{Path(spec).parent.name}/{Path(spec).stem}" if Path(spec).is_file() else spec
         metrics = f"MAE {m['mae']:.3f} m, CD {m['cd']:.3f} m², IoU {m['iou']:.3f}, F1 {m['f1']:.3f}"
+        surface = f"median |error| {format_medians(surface_stats(raw, gt, factor, offset, classes=classes))}"
         print(f"{label}: {metrics} ({args.protocol} protocol{f', MC({mc})' if mc else ''})")
+        print(f"{label} by surface: {surface}")
         low = downsample(gt, factor, offset).cpu().numpy()[None]
         shown = up.finish(low, raw[None], None if std is None else std[None])
-        panels.append(Panel(f"{label}: {metrics}{f', MC({mc}) mean, LiDAR-SR filter' if mc else ''}", shown.range[0],
-                            None if shown.std is None else shown.std[0]))
+        panels.append(Panel(f"{label}: {metrics}; {surface}{f'; MC({mc}) mean, LiDAR-SR filter' if mc else ''}",
+                            shown.range[0], None if shown.std is None else shown.std[0]))
     comparison_figure(args.out, gt.cpu().numpy(), panels, factor=factor, offset=offset,
                       sensor=sensor if args.bev > 0 else None, bev_m=args.bev, max_range=args.max_range,
                       error_max_m=args.error_max, row0_bottom=sensor.row0 == "bottom",

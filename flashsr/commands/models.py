@@ -1,7 +1,12 @@
-"""``flashsr models``: list registered models and their parameter counts."""
+"""``flashsr models``: registered models with parameter counts, then the shipped (pretrained) ones with what they
+were trained on and their measured scores on the real KITTI scans."""
 import argparse
+import fnmatch
 
 from flashsr.models import create_model, list_models
+from flashsr.models.pretrained import default_model, shipped_models
+
+_METRICS = ("mae", "cd", "iou", "f1")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -11,5 +16,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     for name in list_models(args.pattern):
         n = sum(p.numel() for p in create_model(name).parameters())
-        print(f"{name:24s} {n:>12,d} parameters")
+        shipped = "  [shipped weights]" if name in shipped_models() else ""
+        print(f"{name:24s} {n:>12,d} parameters{shipped}")
+    shipped = {k: v for k, v in shipped_models().items() if fnmatch.fnmatch(k, args.pattern)}
+    if not shipped:
+        return 0
+    print(f"\nshipped weights (Upsampler.load(NAME), create_model(NAME, pretrained=True), --model NAME); "
+          f"default: {default_model()}")
+    for name, entry in shipped.items():
+        print(f"\n{name}: {entry['file']}\n  trained on: {entry['trained_on']}\n  command:    {entry['command']}"
+              f"\n  cost:       {entry['cost']}")
+        for data, scores in entry.get("scores", {}).items():
+            cells = ", ".join(f"{m.upper()} {scores[m]:.3f}" for m in _METRICS if m in scores)
+            print(f"  {data}: {cells}")
     return 0

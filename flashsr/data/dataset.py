@@ -1,6 +1,9 @@
 """Frames as range images, and the torch Dataset of (low-res, high-res) training pairs in network space."""
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -8,6 +11,7 @@ from typing import Sequence
 import numpy as np
 import torch
 from torch.utils.data import Dataset
+from tqdm import tqdm
 
 from flashsr.io import ScanFileError, read_range_image, read_scan, scan_suffix
 from flashsr.projection import check_encoding, clip_range, downsample, project, to_network
@@ -31,6 +35,52 @@ def load_range_image(path: "str | Path", sensor: Sensor, *, columns: int | None 
             raise ScanFileError(path, f"range image of shape {arr.shape} does not match sensor {sensor.name!r} "
                                       f"({sensor.beams}, {sensor.width})")
     return project(read_scan(path, columns=columns), sensor).range
+
+
+def default_cache_dir() -> Path:
+    """``$FLASHSR_CACHE``, else ``$XDG_CACHE_HOME/flashsr`` (``~/.cache/flashsr``): where frame stacks live."""
+    if os.environ.get("FLASHSR_CACHE"):
+        return Path(os.environ["FLASHSR_CACHE"])
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "flashsr"
+
+
+def _stack_key(files: Sequence[Path], sensor: Sensor, columns: int | None) -> str:
+    """Hash of what a frame stack depends on: each file's resolved path, size and mtime, the sensor, columns."""
+    h = hashlib.sha256(json.dumps([sensor.to_dict(), columns]).encode())
+    for f in files:
+        st = f.stat()
+        h.update(f"{f.resolve()}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:20]
+
+
+def frame_stack(files: Sequence["str | Path"], sensor: Sensor, *, columns: int | None = None,
+                cache_dir: "str | Path | None" = None) -> np.ndarray:
+    """All ``files`` as one read-only memory-mapped ``(N, H, W)`` float32 stack of range images in metres.
+
+    Projected once (:func:`load_range_image`, with a progress bar) into ``cache_dir`` (default
+    :func:`default_cache_dir`) as ``frames-<key>.npy``, where the key hashes each file's path, size and mtime,
+    the sensor and ``columns``: a changed file or sensor makes a new stack, never a stale one. The file is written
+    under a temporary name and renamed when complete, so an interrupted preparation leaves no stack behind.
+    Every process (data-loader workers, DDP ranks) maps the same file: the OS page cache shares it.
+    """
+    files = [Path(f) for f in files]
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = cache_dir / f"frames-{_stack_key(files, sensor, columns)}.npy"
+    if not path.is_file():
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            stack = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32,
+                                              shape=(len(files), sensor.beams, sensor.width))
+            for i, f in enumerate(tqdm(files, desc=f"cache range images ({sensor.name})", unit="frame",
+                                       mininterval=2.0)):
+                stack[i] = load_range_image(f, sensor, columns=columns)
+            stack.flush()
+            del stack
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+    return np.load(path, mmap_mode="r")
 
 
 @dataclass
@@ -83,14 +133,17 @@ class RangePairDataset(Dataset):
     ``range_window`` metres set to 0, empty), ``low`` is ``(1, H / factor, W)`` rows ``offset::factor``
     of it (plus noise on its measured pixels with ``augment.input_noise_m``). With ``augment``, each item draws
     its augmentation from a generator seeded by ``(seed, epoch, i)``, so a run is reproducible and resumable
-    (call :meth:`set_epoch`). With ``cache``, each frame's windowed image
-    is kept in memory after its first read (augmentation still runs per item on a copy); use it with
-    ``num_workers=0``, since worker processes do not share the cache.
+    (call :meth:`set_epoch`). ``cache``: ``False``/``"none"`` projects every frame on every read; ``True``/
+    ``"memory"`` keeps each frame's windowed image in memory after its first read (use with ``num_workers=0``,
+    since worker processes do not share it); ``"disk"`` projects all frames once into a memory-mapped stack
+    (:func:`frame_stack`, in ``cache_dir``) that every worker and later run shares. Augmentation runs per item on
+    a copy in every mode.
     """
 
     def __init__(self, files: Sequence["str | Path"], sensor: Sensor, *, factor: int = 4, offset: int = 0,
                  augment: Augment | None = None, range_window: tuple[float, float] | None = None,
-                 seed: int = 0, columns: int | None = None, cache: bool = False, encoding: str = "log"):
+                 seed: int = 0, columns: int | None = None, cache: "bool | str" = False, encoding: str = "log",
+                 cache_dir: "str | Path | None" = None):
         if not files:
             raise ValueError("RangePairDataset needs at least one file")
         if sensor.beams % factor:
@@ -100,7 +153,12 @@ class RangePairDataset(Dataset):
         self.augment, self.range_window, self.seed, self.columns = augment, range_window, seed, columns
         self.encoding = check_encoding(encoding)
         self.epoch = 0
-        self._cache: dict[int, np.ndarray] | None = {} if cache else None
+        mode = {False: "none", True: "memory"}.get(cache, cache)
+        if mode not in ("none", "memory", "disk"):
+            raise ValueError(f"cache must be none, memory or disk, got {cache!r}")
+        self._cache: dict[int, np.ndarray] | None = {} if mode == "memory" else None
+        self._stack = frame_stack(self.files, sensor, columns=columns, cache_dir=cache_dir) if mode == "disk" \
+            else None
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -112,7 +170,10 @@ class RangePairDataset(Dataset):
         """Frame ``i`` in metres, ``(H, W)``, windowed but not augmented."""
         if self._cache is not None and i in self._cache:
             return self._cache[i]
-        image = load_range_image(self.files[i], self.sensor, columns=self.columns)
+        if self._stack is not None:
+            image = np.array(self._stack[i])  # a private copy out of the shared map
+        else:
+            image = load_range_image(self.files[i], self.sensor, columns=self.columns)
         if self.range_window is not None:
             image = clip_range(image, *self.range_window)
         if self._cache is not None:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import io as _io
 import json
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -11,8 +12,13 @@ from tqdm import tqdm
 
 from flashsr.data.dataset import load_range_image
 from flashsr.data.layouts import find_scans, group_of
-from flashsr.io import atomic_write, write_text_atomic
+from flashsr.io import atomic_write, is_scan_file, write_text_atomic
 from flashsr.sensors import Sensor
+
+
+class PrepareRefused(ValueError):
+    """:func:`prepare` refused to start (nothing written): no scans, not a scan file, ``out_dir`` unusable or
+    prepared with another sensor."""
 
 
 @dataclass
@@ -22,10 +28,23 @@ class PrepareReport:
     failed: dict[str, str] = field(default_factory=dict)
 
 
+def _frame_name(scan: Path) -> str:
+    return scan.name[: -len(".pcd.bin")] if scan.name.lower().endswith(".pcd.bin") else scan.stem
+
+
 def prepared_path(scan: Path, out_dir: Path) -> Path:
-    """Where the range image of ``scan`` goes: ``out_dir/<group>/<frame>.npy``."""
-    name = scan.name[: -len(".pcd.bin")] if scan.name.endswith(".pcd.bin") else scan.stem
-    return out_dir / group_of(scan) / f"{name}.npy"
+    """Where the range image of ``scan`` goes when no other scan of its group has its frame name:
+    ``out_dir/<group>/<frame>.npy`` (:func:`prepared_paths` gives the names of a whole folder)."""
+    return out_dir / group_of(scan) / f"{_frame_name(scan)}.npy"
+
+
+def prepared_paths(scans: list[Path], out_dir: Path) -> dict[Path, Path]:
+    """Output of every scan: ``out_dir/<group>/<frame>.npy``; scans of one group that share a frame name
+    (``scan.bin`` and ``scan.pcd.bin``) each keep their whole file name instead (``scan.bin.npy``,
+    ``scan.pcd.bin.npy``), so no output is claimed twice and no frame is taken for another one already there."""
+    claims = Counter((group_of(s), _frame_name(s)) for s in scans)
+    return {s: out_dir / group_of(s) / (f"{_frame_name(s)}.npy" if claims[(group_of(s), _frame_name(s))] == 1
+                                        else f"{s.name}.npy") for s in scans}
 
 
 def prepare(input_dir: "str | Path", out_dir: "str | Path", sensor: Sensor, *, columns: int | None = None,
@@ -37,24 +56,37 @@ def prepare(input_dir: "str | Path", out_dir: "str | Path", sensor: Sensor, *, c
     records the sensor; re-running with another sensor into the same folder is refused.
     """
     input_dir, out_dir = Path(input_dir), Path(out_dir)
+    if input_dir.is_file() and not is_scan_file(input_dir):
+        raise PrepareRefused(f"{input_dir}: not a scan file; give a folder of scans")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise PrepareRefused(f"{out_dir}: exists and is not a folder")
     scans = find_scans(input_dir)
     if not scans:
-        raise ValueError(f"{input_dir}: no scan files found")
+        raise PrepareRefused(f"{input_dir}: no scan files found")
     meta_path = out_dir / "prepare.json"
     meta = {"input": str(input_dir.resolve()), "sensor": sensor.to_dict(), "columns": columns}
     if meta_path.is_file():
-        old = json.loads(meta_path.read_text())
-        if old.get("sensor") != meta["sensor"] or old.get("columns") != columns:
-            raise ValueError(f"{out_dir} was prepared with another sensor/columns; use a new --out folder")
+        try:
+            old = json.loads(meta_path.read_text())
+        except (ValueError, UnicodeDecodeError) as e:
+            raise PrepareRefused(f"{meta_path}: not readable ({e}); use a new --out folder") from None
+        if not isinstance(old, dict) or old.get("sensor") != meta["sensor"] or old.get("columns") != columns:
+            raise PrepareRefused(f"{out_dir} was prepared with another sensor/columns; use a new --out folder")
     else:
         write_text_atomic(meta_path, json.dumps(meta, indent=2))
     inputs = {s.resolve() for s in scans}
+    targets = prepared_paths(scans, out_dir)
+    claimed: dict[Path, Path] = {}
     report = PrepareReport()
     for scan in tqdm(scans, desc="prepare", unit="scan", disable=not progress):
-        target = prepared_path(scan, out_dir)
+        target = targets[scan]
         if target.resolve() in inputs:
             report.failed[str(scan)] = f"output {target} would overwrite an input"
             continue
+        if target in claimed:  # only for names such as scan.bin next to scan.bin.npy
+            report.failed[str(scan)] = f"output {target} is already the output of {claimed[target]}"
+            continue
+        claimed[target] = scan
         if target.exists():
             report.skipped_existing.append(str(scan))
             continue

@@ -2,14 +2,16 @@
 from __future__ import annotations
 
 import json
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from flashsr.data.layouts import find_scans, group_of
-from flashsr.io import write_text_atomic
 
 SPLITS = ("train", "val", "test")
+SPLIT_FILES = tuple(f"{name}.txt" for name in SPLITS) + ("split.json",)
 
 
 def split_groups(groups: list[str], fractions: tuple[float, float, float], seed: int) -> dict[str, list[str]]:
@@ -47,8 +49,15 @@ def check_disjoint(splits: dict[str, list[Path]]) -> None:
 
 
 def split_dataset(root: "str | Path", out_dir: "str | Path", seed: int = 0,
-                  fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)) -> dict[str, list[str]]:
-    """Write ``train.txt``, ``val.txt``, ``test.txt`` (paths relative to ``root``) and ``split.json`` to ``out_dir``."""
+                  fractions: tuple[float, float, float] = (0.8, 0.1, 0.1), *,
+                  overwrite: bool = True) -> dict[str, list[str]]:
+    """Write ``train.txt``, ``val.txt``, ``test.txt`` (paths relative to ``root``) and ``split.json`` to ``out_dir``.
+
+    Problems with the data (no scans, too few drives, bad fractions) raise ``ValueError`` before anything is
+    written; the four files are then written together (each to a temporary file first, renamed only when all are
+    complete). ``overwrite=False`` raises ``FileExistsError`` if ``out_dir`` holds any of them (``flashsr split``
+    passes its ``--overwrite``; the training loop re-writes its own split on resume).
+    """
     root = Path(root)
     files = find_scans(root)
     if not files:
@@ -57,12 +66,46 @@ def split_dataset(root: "str | Path", out_dir: "str | Path", seed: int = 0,
     lists = {name: [f for f in files if group_of(f) in set(groups[name])] for name in SPLITS}
     check_disjoint(lists)
     out_dir = Path(out_dir)
-    for name in SPLITS:
-        write_text_atomic(out_dir / f"{name}.txt", "".join(f"{f.relative_to(root)}\n" for f in lists[name]))
     meta = {"root": str(root.resolve()), "seed": seed, "fractions": list(fractions), "groups": groups,
             "frames": {k: len(v) for k, v in lists.items()}}
-    write_text_atomic(out_dir / "split.json", json.dumps(meta, indent=2))
+    texts = {f"{name}.txt": "".join(f"{f.relative_to(root)}\n" for f in lists[name]) for name in SPLITS}
+    texts["split.json"] = json.dumps(meta, indent=2)
+    _write_together(out_dir, texts, overwrite=overwrite)
     return groups
+
+
+def _write_together(out_dir: Path, texts: dict[str, str], *, overwrite: bool) -> None:
+    """Write ``out_dir/<name>`` for every entry: all temporary files first, then the renames; a failure before
+    the renames leaves ``out_dir`` as it was (no partial split)."""
+    if not overwrite:
+        there = [name for name in texts if (out_dir / name).exists()]
+        if there:
+            raise FileExistsError(f"{out_dir}: holds {', '.join(there)} already; refusing to overwrite")
+    created = not out_dir.exists()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    temps: dict[str, str] = {}
+    try:
+        for name, text in texts.items():
+            fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{name}.", suffix=".tmp")
+            temps[name] = tmp
+            with os.fdopen(fd, "wb") as f:
+                f.write(text.encode("utf-8"))
+                f.flush()
+                os.fsync(f.fileno())
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)
+    except BaseException:
+        for tmp in temps.values():
+            Path(tmp).unlink(missing_ok=True)
+        if created:
+            try:
+                out_dir.rmdir()
+            except OSError:
+                pass
+        raise
+    for name, tmp in temps.items():
+        os.replace(tmp, out_dir / name)
 
 
 def read_split(list_file: "str | Path", root: "str | Path | None" = None) -> list[Path]:

@@ -146,6 +146,7 @@ class MultiScaleFusion(nn.Module):
 FLASH_KITTI = dict(img_size=(16, 1024), upscale=4, patch_size=(1, 4), embed_dim=96, depths=(2, 2, 2, 2),
                    num_heads=(3, 6, 12, 24), window_size=(2, 8), mlp_ratio=4.0, drop_path_rate=0.1, norm_eps=1e-5)
 FLASH_TINY = {**FLASH_KITTI, "embed_dim": 16, "depths": (2, 2, 2), "num_heads": (1, 2, 4)}
+FLASH_SMALL = {**FLASH_KITTI, "embed_dim": 32, "num_heads": (1, 2, 4, 8)}
 
 
 def flash_parts(fa: bool = True, msf: bool = True, fft_backend: str = "torch") -> UNetParts:
@@ -191,3 +192,9 @@ def flash_none(**overrides) -> SwinUNet:
 def flash_tiny(**overrides) -> SwinUNet:
     """FLASH (FA + MSF) with embed 16, three stages (2, 2, 2) and heads (1, 2, 4): ~0.25 M parameters."""
     return build_flash(FLASH_TINY, overrides)
+
+
+@register_model
+def flash_small(**overrides) -> SwinUNet:
+    """FLASH (FA + MSF) with embed 32 and heads (1, 2, 4, 8), official depths: ~3.8 M parameters (CPU scale)."""
+    return build_flash(FLASH_SMALL, overrides)

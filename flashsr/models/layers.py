@@ -24,6 +24,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+try:  # private torch helpers (torch >= 2.0); without them the cache simply never skips a mode
+    from torch.utils._python_dispatch import _get_current_dispatch_mode
+except ImportError:  # pragma: no cover
+    def _get_current_dispatch_mode():
+        return None
+_function_mode_enabled = getattr(torch._C, "_is_torch_function_mode_enabled", lambda: False)
+
 Pair = tuple[int, int]
 NormLayer = Callable[[int], nn.Module]
 
@@ -44,15 +51,39 @@ def init_weights(module: nn.Module) -> None:
         nn.init.zeros_(module.bias)
 
 
+def _tensor_mode_active() -> bool:
+    """True under a torch function mode (``with torch.device(...)``, ``set_default_device``) or a dispatch mode
+    (fake / meta tensors): what a builder makes there must not be kept for later, ordinary calls."""
+    return _function_mode_enabled() or _get_current_dispatch_mode() is not None
+
+
 def compile_friendly_cache(fn: Callable) -> Callable:
-    """``functools.lru_cache`` for pure tensor builders (masks, indices, DFT matrices); under ``torch.compile`` the
-    builder is traced directly (constant-folded into the graph) instead of going through the cache."""
-    cached = functools.lru_cache(maxsize=None)(fn)
+    """Cache for pure tensor builders (masks, indices, DFT matrices), shared by every module that calls them.
+
+    A cached tensor is handed to every later caller, whatever mode that caller runs in, so it must suit all of
+    them: it is always built outside ``torch.inference_mode`` (an inference tensor cannot be saved for backward, so
+    a first call under ``inference_mode`` used to break every later training of a model of the same size), the
+    key holds the default dtype, and nothing is cached under a tensor mode (meta/fake tensors, a default-device
+    context), where the builder simply runs. Under ``torch.compile`` the builder is traced directly
+    (constant-folded into the graph). The cached tensors are shared: do not modify them in place.
+    ``cache_clear()`` empties the cache.
+    """
+    cache: dict = {}
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        return (fn if torch.compiler.is_compiling() else cached)(*args, **kwargs)
+        if torch.compiler.is_compiling() or _tensor_mode_active():
+            return fn(*args, **kwargs)
+        key = (args, tuple(kwargs.items()) if kwargs else (), torch.get_default_dtype())
+        value = cache.get(key)
+        if value is None:
+            with torch.inference_mode(False), torch.no_grad():
+                value = fn(*args, **kwargs)
+            cache[key] = value
+        return value
 
+    wrapper.cache_clear = cache.clear  # type: ignore[attr-defined]
+    wrapper.cache_size = lambda: len(cache)  # type: ignore[attr-defined]
     return wrapper
 
 

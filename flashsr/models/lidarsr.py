@@ -64,6 +64,10 @@ class LiDARSR(nn.Module):
         )
         self.out = nn.Sequential(nn.Conv2d(widths[0], 1, 1), nn.ReLU())
 
+    def prepare_residual(self) -> None:
+        """Residual mode (:mod:`flashsr.models.residual`): drop the final ReLU, which would clip corrections."""
+        self.out[1] = nn.Identity()
+
     def forward(self, x: Tensor) -> Tensor:
         """``x``: ``(B, 1, H, W)`` network-space ranges -> ``(B, 1, upscale*H, W)``."""
         return self.forward_head(*self.forward_features(x))

@@ -15,6 +15,7 @@ TULIP_PARTS = UNetParts(attn_layer=WindowAttention, upsample_layer=PatchUnmergin
 TULIP_KITTI = dict(img_size=(16, 1024), upscale=4, patch_size=(1, 4), embed_dim=96, depths=(2, 2, 2, 2),
                    num_heads=(3, 6, 12, 24), window_size=(2, 8), mlp_ratio=4.0, drop_path_rate=0.1, norm_eps=1e-6)
 TULIP_TINY = {**TULIP_KITTI, "embed_dim": 16, "depths": (2, 2, 2), "num_heads": (1, 2, 4)}
+TULIP_SMALL = {**TULIP_KITTI, "embed_dim": 32, "num_heads": (1, 2, 4, 8)}
 
 
 def build_tulip(defaults: dict, overrides: dict) -> SwinUNet:
@@ -32,3 +33,9 @@ def tulip(**overrides) -> SwinUNet:
 def tulip_tiny(**overrides) -> SwinUNet:
     """TULIP with embed 16, three stages (2, 2, 2) and heads (1, 2, 4): ~0.2 M parameters."""
     return build_tulip(TULIP_TINY, overrides)
+
+
+@register_model
+def tulip_small(**overrides) -> SwinUNet:
+    """TULIP with embed 32 and heads (1, 2, 4, 8), official depths: ~3.0 M parameters (CPU scale)."""
+    return build_tulip(TULIP_SMALL, overrides)

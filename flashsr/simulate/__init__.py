@@ -8,7 +8,11 @@ Typical use::
     scan.labels   # (N,) uint32 SemanticKITTI labels (instance << 16 | class)
 
 For sequences build the scene once and step through frames with :class:`Simulator` (what ``flashsr simulate``
-does). Every random draw comes from a stream of ``(seed, sequence, purpose, index)`` (see
+does). The sensor model follows the real KITTI HDL-64E (``NoiseConfig``: ~2,130 firings per laser per turn, so
+several returns compete for each image pixel; the ego car and roof rack as solids; the rolling shutter of the
+sweep; mount pitch) and the streets are randomised per sequence (``SceneConfig``); ``NoiseConfig.legacy()`` with
+``SceneConfig.legacy()`` is the first simulator, bit for bit. :mod:`flashsr.simulate.realism` scores scans
+against real ones (``benchmarks/bench_sim_realism.py``). Every random draw comes from a stream of ``(seed, sequence, purpose, index)`` (see
 :func:`flashsr.simulate.scene.rng_stream`), so the same seed gives the same bytes and any frame can be made alone.
 """
 from __future__ import annotations
@@ -22,8 +26,8 @@ from flashsr.projection import point_columns
 from flashsr.sensors import Sensor, get_sensor
 from flashsr.simulate import raycast
 from flashsr.simulate.noise import NoiseConfig, apply_returns, draw_calibration, glass, occluded, ray_directions
-from flashsr.simulate.scene import (CABIN, FACADE, LABELS, POROUS, RETRO, VEGETATION, Scene, SceneConfig,
-                                    facade_panes, generate_scene, ground_surface, rng_stream)
+from flashsr.simulate.scene import (BOX, CABIN, CYLINDER, FACADE, LABELS, POROUS, RETRO, SPHERE, VEGETATION, Scene,
+                                    SceneConfig, facade_panes, generate_scene, ground_surface, rng_stream)
 
 __all__ = ["LABELS", "NoiseConfig", "Scene", "SceneConfig", "SimScan", "Simulator", "generate_scene",
            "ray_azimuths", "simulate_scan"]
@@ -107,6 +111,10 @@ class Simulator:
         scene: from :func:`generate_scene`.
         noise: sensor effects (defaults: :class:`NoiseConfig`).
         seed, sequence: select the random streams (sensor calibration and per-frame noise).
+
+    Attributes (fixed for the sequence): ``firings`` rays per beam per scan (None: one per image column),
+    ``ray_az`` ``(H, W')`` radians and ``ego_mask`` ``(H, W')`` bool (rays hidden by the vehicle), both with
+    rows in ascending elevation.
     """
 
     def __init__(self, sensor: Sensor | str, scene: Scene, noise: NoiseConfig | None = None, *, seed: int = 0,
@@ -117,18 +125,61 @@ class Simulator:
         self.seed, self.sequence = seed, sequence
         self.calib = draw_calibration(self.sensor.beams, self.sensor.mount_height_m, self.noise,
                                       rng_stream(seed, sequence, 4))
+        extra = rng_stream(seed, sequence, 8)  # the unit's firing grid and the ego body (own stream)
         elev = np.radians(self.sensor.row_elevations_deg())
         self._order = np.argsort(elev, kind="stable")  # sorted position -> image row
         self._elev = elev[self._order]
         self._heights = self.sensor.row_heights_m()[self._order]
-        self._az = ray_azimuths(self.sensor)
+        h = self.sensor.beams
+        self.firings = self.noise.firings(self.sensor.name, self.sensor.width, extra)
+        if self.firings is None:  # one ray per image column, at the column's centre
+            self._az = ray_azimuths(self.sensor)
+            ray_az = np.broadcast_to(self._az, (h, len(self._az)))
+        else:  # each laser fires on a grid of `firings` azimuths, shifted by its own phase
+            step = 2 * np.pi / self.firings
+            self._az = (np.arange(self.firings) + 0.5) * step
+            # (within a quarter step, so that no ray comes near azimuth 0, where a beam's sweep starts)
+            phase = extra.uniform(-0.25, 0.25, h) * step if self.noise.azimuth_phase else np.zeros(h)
+            ray_az = np.mod(self._az[None, :] + phase[:, None], 2 * np.pi)
+        self._ray_az = self.ray_az = ray_az  # (H, W') azimuth of every ray, rows in sorted position
+        w = ray_az.shape[1]
+        self._trig = (np.cos(ray_az).astype(np.float32), np.sin(ray_az).astype(np.float32))
         # native point order: top beam first, each beam sweeping azimuth up from 0 (flat ray index)
-        h, w = self.sensor.beams, self.sensor.width
-        self._native_order = (np.arange(h)[::-1, None] * w + np.argsort(self._az, kind="stable")[None, :]).ravel()
+        sweep = np.argsort(ray_az, axis=1, kind="stable")
+        self._native_order = (np.arange(h)[::-1, None] * w + sweep[::-1]).ravel()
         self.max_range = min(self.sensor.max_range, scene.config.max_range_m or np.inf)
         self._pad = float(np.abs(self._heights).max()) + 0.05
-        hidden = occluded(self._elev, self._az, self.noise).ravel()  # vehicle body: "hit" at 0.1 m, no return
-        self._blocked = np.where(hidden, 0.1, np.inf).astype(np.float32)
+        self._shift = None
+        if self.noise.rolling_shutter and scene.config.ego_speed_m:
+            # the sweep runs from the rear (atan2 = -pi) with increasing azimuth; the pose is the mid-sweep one
+            frac = np.mod(ray_az + np.pi, 2 * np.pi) / (2 * np.pi) - 0.5
+            self._shift = np.zeros((h, w, 3), np.float32)
+            self._shift[..., 0] = frac * scene.config.ego_speed_m
+        hidden = occluded(self._elev, ray_az, self.noise)  # vehicle body: "hit" at 0.1 m, no return
+        if self.noise.ego_body:
+            hidden |= self._ego_shadow(extra)
+        self.ego_mask = hidden.reshape(h, w)
+        self._blocked = np.where(hidden.ravel(), 0.1, np.inf).astype(np.float32)
+
+    def _ego_shadow(self, rng: np.random.Generator) -> np.ndarray:
+        """``(H, W')`` bool: the rays (sorted rows, nominal directions, each from its emitter) that hit the ego
+        body (``noise.ego_body``, each solid shifted by this sequence's ``ego_jitter_m`` draw)."""
+        shapes = {"box": BOX, "cylinder": CYLINDER, "sphere": SPHERE}
+        body = np.array([[float(v) for v in solid[1:7]] for solid in self.noise.ego_body])
+        kind = np.array([shapes[str(solid[0])] for solid in self.noise.ego_body])
+        center = body[:, :3] + rng.normal(0.0, self.noise.ego_jitter_m, (len(body), 3)) * (self.noise.ego_jitter_m > 0)
+        el = (self._elev + self.calib.beam_offset[self._order])[:, None]
+        az = self._ray_az
+        dirs = np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)), axis=-1)
+        origins = np.zeros((len(el), 3))
+        origins[:, 2] = self._heights
+        rays = raycast.Rays.build(origins, dirs, self._elev, self._az)
+        n = len(body)
+        prims = raycast.Primitives(center, np.abs(body[:, 3:]), np.zeros(n), kind, np.zeros(n, np.float32),
+                                   np.zeros(n))
+        far = raycast.Street(-1e4, np.array([0.0, 1e6]), 1e6, 1.0, 0.0, np.zeros((0, 2)), 0.0)
+        hits = raycast.cast(rays, prims, far, 10.0, rng, self._pad)
+        return (hits.prim >= 0).reshape(rays.shape)
 
     def _pose(self, frame: int) -> _Pose:
         """Where the sensor is at ``frame``: the ego drives its lane at ``ego_speed_m`` per frame."""
@@ -143,12 +194,14 @@ class Simulator:
         """Rays in the sensor-centred street frame, plus the sensor-frame origins ``(H, 3)`` and unit dirs
         ``(H, W, 3)`` (float32). ``rotation``: sensor to sensor-centred frame; ``slope`` ``(2,)`` the road's
         gradient in that frame."""
-        dirs = ray_directions(self._elev + self.calib.beam_offset[self._order], self._az, self.noise, rng)
+        az = self._az if self.firings is None else self._trig
+        dirs = ray_directions(self._elev + self.calib.beam_offset[self._order], az, self.noise, rng)
         origins = np.zeros((len(dirs), 3))
         origins[:, 2] = self._heights
         shear = np.array([[1, 0, 0], [0, 1, 0], [-slope[0], -slope[1], 1.0]])  # z -> height above the road
         m = (shear @ rotation).astype(np.float32)
-        return raycast.Rays.build(origins @ m.T, dirs @ m.T, self._elev, self._az), origins, dirs
+        offsets = None if self._shift is None else self._shift @ m.T
+        return raycast.Rays.build(origins @ m.T, dirs @ m.T, self._elev, self._az, offsets), origins, dirs
 
     def _primitives(self, frame: int, pose: _Pose) -> tuple[raycast.Primitives, np.ndarray]:
         """Scene primitives near the sensor, in the sensor-centred frame, and their scene indices."""
@@ -169,9 +222,11 @@ class Simulator:
         cross = scene.cross_streets[np.abs(scene.cross_streets - pose.street[0]) < self.max_range + 20.0]
         phi = cross / scene.radius
         outward = np.sign(scene.radius) * np.column_stack([np.sin(phi), -np.cos(phi)])
-        return raycast.Street(-pose.street[2], pose.to_local @ (np.array([0.0, scene.radius]) - pose.world),
-                              scene.radius, cfg.street_width_m / 2, cfg.curb_height_m, outward @ pose.to_local.T,
-                              cfg.cross_street_width_m / 2)
+        half = cfg.street_width_m / 2
+        road_z = -pose.street[2] + scene.crown * min((pose.street[1] / half) ** 2, 1.0)  # crown under the ego
+        return raycast.Street(road_z, pose.to_local @ (np.array([0.0, scene.radius]) - pose.world),
+                              scene.radius, half, cfg.curb_height_m, outward @ pose.to_local.T,
+                              cfg.cross_street_width_m / 2, scene.crown)
 
     def _returns(self, hits: raycast.Hits, rays: raycast.Rays, pose: _Pose, street: raycast.Street,
                  scene_idx: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -185,7 +240,8 @@ class Simulator:
         label = np.where(sid >= 0, scene.label[obj] | (scene.instance[obj] << 16), 0)
         reflectance = np.where(sid >= 0, scene.reflectance[obj], np.float32(0.0))
         g = np.flatnonzero(ground)
-        px, py = (np.repeat(rays.origins[k], w)[g] + t[g] * rays.dirs[k, g] for k in range(2))
+        o = rays.ray_origins(g)
+        px, py = (o[k] + t[g] * rays.dirs[k, g] for k in range(2))
         label[g], reflectance[g] = ground_surface(scene.config, pose.street[0] + street.along(px, py),
                                                   street.lateral(px, py), street.cross_offset(px, py),
                                                   hits.prim[g] != raycast.ROAD)
@@ -206,7 +262,13 @@ class Simulator:
         slope = pose.to_local @ self.scene.slope
         wobble = rng_stream(self.seed, self.sequence, 6, frame).normal(0.0, self.noise.wobble_sigma_deg, 2)
         roll, pitch = np.radians(wobble)
-        return _mount_rotation(slope, self.calib.roll + roll, self.calib.pitch + pitch), slope
+        pitch += np.radians(self.noise.mount_pitch_deg)
+        follow = slope
+        if self.scene.crown:  # the car stands on the cambered road: it rolls with the surface under it
+            half = self.scene.config.street_width_m / 2
+            u = float(np.clip(pose.street[1], -half, half))
+            follow = slope + np.array([0.0, -2 * self.scene.crown * u / half ** 2])
+        return _mount_rotation(follow, self.calib.roll + roll, self.calib.pitch + pitch), slope
 
     def sensor_pose(self, frame: int) -> np.ndarray:
         """Sensor-to-world transform ``(4, 4)`` at ``frame`` (world: x, y of :meth:`Scene.to_world`, z up)."""
@@ -229,12 +291,19 @@ class Simulator:
 
         h, w = rays.shape
         ray = self._native_order[r[self._native_order] > 0]
-        pos, col = ray // w, ray % w
+        pos = ray // w
         xyz = origins[pos] + r[ray, None].astype(np.float64) * dirs.reshape(h * w, 3)[ray]
+        # image column: the ray's own with one ray per column, else where the point falls (as projecting it would)
+        col = ray % w if self.firings is None else point_columns(xyz[:, 0], xyz[:, 1], self.sensor)
         rows = self._order[pos]
-        image = np.zeros((h, w), np.float32)
-        label_image = np.zeros((h, w), np.uint32)
-        image[rows, col], label_image[rows, col] = r[ray], label[ray]
+        width = self.sensor.width
+        winner = np.full(h * width, -1, np.int64)  # several firings per pixel: the last in native order wins
+        np.maximum.at(winner, rows * width + col, np.arange(len(ray)))
+        filled = np.flatnonzero(winner >= 0)
+        image = np.zeros(h * width, np.float32)
+        label_image = np.zeros(h * width, np.uint32)
+        image[filled], label_image[filled] = r[ray[winner[filled]]], label[ray[winner[filled]]]
+        image, label_image = image.reshape(h, width), label_image.reshape(h, width)
         points = np.concatenate([xyz, intensity[ray, None]], axis=1).astype(np.float32)
         return SimScan(points, label[ray], rows.astype(np.int64), image, label_image, self.sensor_pose(frame))
 

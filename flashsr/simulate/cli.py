@@ -40,11 +40,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a SceneConfig or NoiseConfig field, e.g. --set street_width_m=12 "
                         "--set setback_m=[1,4] (YAML values; repeatable)")
+    p.add_argument("--preset", choices=("default", "legacy"), default="default",
+                   help="starting configs: the defaults, or 'legacy' (the first simulator: one ray per column, "
+                        "rectangular self-occlusion, flat roads, sparser streets); --set applies on top")
 
 
-def _configs(overrides: list[str]) -> tuple[SceneConfig, NoiseConfig]:
-    """Default configs with ``KEY=VALUE`` overrides applied (``ValueError`` on unknown keys or bad values)."""
-    scene, noise = SceneConfig(), NoiseConfig()
+def _configs(overrides: list[str], preset: str = "default") -> tuple[SceneConfig, NoiseConfig]:
+    """Configs of ``preset`` (``"default"`` or ``"legacy"``) with ``KEY=VALUE`` overrides applied (``ValueError``
+    on unknown keys or bad values)."""
+    if preset not in ("default", "legacy"):
+        raise ValueError(f"unknown preset {preset!r}; use 'default' or 'legacy'")
+    scene, noise = (SceneConfig(), NoiseConfig()) if preset == "default" else (SceneConfig.legacy(),
+                                                                              NoiseConfig.legacy())
     for item in overrides:
         key, sep, text = item.partition("=")
         if not sep:
@@ -109,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.frames < 1 or args.sequences < 1:
             raise ValueError("--frames and --sequences must be >= 1")
-        scene_cfg, noise_cfg = _configs(args.set)
+        scene_cfg, noise_cfg = _configs(args.set, getattr(args, "preset", "default"))
         wanted = manifest(args, scene_cfg, noise_cfg)
         _check_folder(out, wanted)
     except (ValueError, KeyError, FileExistsError, TypeError) as e:

@@ -38,6 +38,8 @@ class Rays:
         col_az: ``(W,)`` float64 nominal azimuth per column in ``[0, 2 pi)``.
         margin_el, margin_az: radians; the largest deviation of any ray's actual elevation / azimuth from its
             row's / column's nominal value (jitter, tilt and slope), used to keep culling conservative.
+        offsets: optional ``(3, H * W)`` float32 metres added to the row's origin per ray (the sensor moving
+            during the sweep); None: every ray of a row starts at the row's origin.
     """
 
     origins: np.ndarray
@@ -46,21 +48,33 @@ class Rays:
     col_az: np.ndarray
     margin_el: float
     margin_az: float
+    offsets: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
         return len(self.row_elev), len(self.col_az)
 
+    def ray_origins(self, ray: np.ndarray, row: np.ndarray | None = None) -> np.ndarray:
+        """Origins ``(3, n)`` float32 of the rays with flat indices ``ray`` (``row``: their rows, if known)."""
+        if self.offsets is None:
+            return self.origins.take(ray // self.shape[1] if row is None else row, axis=1)
+        if "_full" not in self.__dict__:  # every ray's own origin, made once
+            self.__dict__["_full"] = np.repeat(self.origins, self.shape[1], axis=1) + self.offsets
+        return self.__dict__["_full"].take(ray, axis=1)
+
     @classmethod
-    def build(cls, origins: np.ndarray, dirs: np.ndarray, row_elev: np.ndarray, col_az: np.ndarray) -> "Rays":
-        """From ``origins (H, 3)`` and ``dirs (H, W, 3)`` (any float dtype) and the nominal angles."""
+    def build(cls, origins: np.ndarray, dirs: np.ndarray, row_elev: np.ndarray, col_az: np.ndarray,
+              offsets: np.ndarray | None = None) -> "Rays":
+        """From ``origins (H, 3)`` and ``dirs (H, W, 3)`` (any float dtype), the nominal angles and optional
+        per-ray origin ``offsets (H, W, 3)``."""
         flat = np.ascontiguousarray(dirs.reshape(-1, 3).T, np.float32)
         h, w = dirs.shape[:2]
         el = np.arctan2(flat[2], np.hypot(flat[0], flat[1])).reshape(h, w)
         az = np.arctan2(flat[1], flat[0]).reshape(h, w)
         d_az = np.mod(az - col_az[None, :] + np.pi, TWO_PI) - np.pi
+        off = None if offsets is None else np.ascontiguousarray(offsets.reshape(-1, 3).T, np.float32)
         return cls(np.ascontiguousarray(origins.T, np.float32), flat, row_elev, np.mod(col_az, TWO_PI),
-                   float(np.abs(el - row_elev[:, None]).max()), float(np.abs(d_az).max()))
+                   float(np.abs(el - row_elev[:, None]).max()), float(np.abs(d_az).max()), off)
 
 
 def angular_bounds(center: np.ndarray, half: np.ndarray, yaw: np.ndarray, pad: float) -> tuple[np.ndarray, ...]:
@@ -111,14 +125,18 @@ def candidate_pairs(rays: Rays, el_lo: np.ndarray, el_hi: np.ndarray, az_lo: np.
     full = span >= TWO_PI
     k0[full], k1[full] = 0, w
     n_rows, n_cols = np.maximum(r1 - r0, 0), np.maximum(k1 - k0, 0)
-    count = n_rows * n_cols
-    total = int(count.sum())
-    prim = np.repeat(np.arange(len(count), dtype=np.int32), count)
-    local = np.arange(total, dtype=np.int32) - np.repeat((np.cumsum(count) - count).astype(np.int32), count)
-    width = n_cols[prim].astype(np.int32)
-    row = r0[prim].astype(np.int32) + local // width
-    col = order[(k0[prim] + local % width) % w].astype(np.int32)
-    return prim, row, row * w + col
+    # one segment per (primitive, row): a run of consecutive columns in azimuth order
+    seg_prim = np.repeat(np.arange(len(n_rows), dtype=np.int32), n_rows)
+    first = np.cumsum(n_rows) - n_rows
+    seg_row = (r0[seg_prim] + np.arange(len(seg_prim)) - first[seg_prim]).astype(np.int32)
+    seg_len = n_cols[seg_prim]
+    start = np.cumsum(seg_len) - seg_len
+    total = int(seg_len.sum())
+    k = np.arange(total, dtype=np.int32) + np.repeat((k0[seg_prim] - start).astype(np.int32), seg_len)
+    k[k >= w] -= w  # windows that wrap past 2 pi
+    row = np.repeat(seg_row, seg_len)
+    col = k if np.array_equal(order, np.arange(w)) else order[k].astype(np.int32)
+    return np.repeat(seg_prim, seg_len), row, row * w + col
 
 
 # --- unit-shape kernels: local origins o = (ox, oy, oz), directions d; return entry and exit t ----------------
@@ -242,6 +260,10 @@ class Street:
     (``z = road_z``) covers ``|u| < half_width`` and the cross streets, strips ``cross_half`` wide on each side of
     the rays from the centre along the unit directions ``cross_dirs`` ``(C, 2)``; everywhere else the ground is
     raised by ``curb`` (sidewalks, yards) with vertical kerb faces at the road edges. Metres.
+
+    ``crown`` (metres, >= 0) gives the street a cambered (crowned) surface: ``z = road_z - crown * (u /
+    half_width) ** 2`` on the street, so it drains to the gutters, which (and the cross streets beyond them) lie
+    ``crown`` below the centre line; 0 keeps the road flat.
     """
 
     road_z: float
@@ -251,6 +273,40 @@ class Street:
     curb: float
     cross_dirs: np.ndarray
     cross_half: float
+    crown: float = 0.0
+
+    def road_height(self, u: np.ndarray) -> np.ndarray:
+        """Road surface height ``z`` ``(n,)`` at lateral offsets ``u`` (metres; also valid on cross streets)."""
+        return self.road_z - self.crown * np.minimum(np.square(u / self.half_width), 1.0)
+
+    def _crowned(self, o: np.ndarray, d: np.ndarray, t_flat: np.ndarray) -> np.ndarray:
+        """Range ``(n,)`` at which rays ``o, d`` ``(3, n)`` meet the crowned road surface, starting from their
+        hit ``t_flat`` on the flat plane ``z = road_z`` (the surface lies between it and ``road_z - crown``):
+        safeguarded Newton steps on ``o_z + t d_z - road_height(u(t))``, kept inside that bracket."""
+        t_low = (np.float32(self.road_z - self.crown) - o[2]) / d[2]
+        t = t_flat.copy()
+        sign = np.float32(np.sign(self.radius))
+        for _ in range(3):
+            px, py = o[0] + t * d[0] - self.center[0], o[1] + t * d[1] - self.center[1]
+            dist = np.maximum(np.hypot(px, py), 1e-6)
+            u = self.radius - sign * dist
+            inside = np.abs(u) < self.half_width
+            du_dt = -sign * (px * d[0] + py * d[1]) / dist
+            f = o[2] + t * d[2] - self.road_height(u)
+            slope = d[2] + np.where(inside, 2 * self.crown * u / self.half_width ** 2 * du_dt, 0.0)
+            t = np.clip(t - f / np.minimum(slope, 0.5 * d[2]), t_flat, t_low)
+        return t.astype(np.float32)
+
+    def road_normal(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        """Unit upward normal ``(3, n)`` float32 of the road surface at points ``(px, py)``."""
+        rx, ry = px - self.center[0], py - self.center[1]
+        dist = np.maximum(np.hypot(rx, ry), 1e-6)
+        u = self.radius - np.sign(self.radius) * dist
+        dz_du = np.where(np.abs(u) < self.half_width, -2 * self.crown * u / self.half_width ** 2, 0.0)
+        # grad u = -sign(radius) * (rx, ry) / dist
+        gx, gy = dz_du * -np.sign(self.radius) * rx / dist, dz_du * -np.sign(self.radius) * ry / dist
+        n = np.stack([-gx, -gy, np.ones_like(gx)])
+        return (n / np.linalg.norm(n, axis=0)).astype(np.float32)
 
     def lateral(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
         """Lateral offset ``u`` ``(n,)`` of points from the centre line, metres (positive to the left)."""
@@ -296,17 +352,23 @@ def cast_ground(rays: Rays, street: Street, max_range: float) -> tuple[np.ndarra
     kind_all = np.full(n, -1)
     normal = np.zeros((3, n), np.float32)
     down = np.flatnonzero(rays.dirs[2] < 0)  # the ground is below the sensor
-    o = np.stack([np.repeat(c, w)[down] for c in rays.origins])
+    o = rays.ray_origins(down)
     d = rays.dirs[:, down]
     z_lo, z_hi = np.float32(street.road_z), np.float32(street.road_z + street.curb)
     t_hi, t_lo = (z_hi - o[2]) / d[2], (z_lo - o[2]) / d[2]
     road_hi = street.in_road(o[0] + t_hi * d[0], o[1] + t_hi * d[1])
+    if street.crown > 0:  # the road surface lies below z_lo away from the centre line
+        on = np.flatnonzero(road_hi)
+        t_lo[on] = street._crowned(o[:, on], d[:, on], t_lo[on])
     road_lo = road_hi.copy()
     road_lo[road_hi] = street.in_road(o[0, road_hi] + t_lo[road_hi] * d[0, road_hi],
                                       o[1, road_hi] + t_lo[road_hi] * d[1, road_hi])
     t = np.where(road_lo, t_lo, t_hi)
     kind = np.where(road_lo, ROAD, RAISED)
     nx, ny, nz = np.zeros(len(down), np.float32), np.zeros(len(down), np.float32), np.ones(len(down), np.float32)
+    if street.crown > 0:
+        on = np.flatnonzero(road_lo)
+        nx[on], ny[on], nz[on] = street.road_normal(o[0, on] + t[on] * d[0, on], o[1, on] + t[on] * d[1, on])
     kerb = np.flatnonzero(road_hi & ~road_lo)
     t_k, nx[kerb], ny[kerb] = _kerb_faces(o[:, kerb].astype(np.float64), d[:, kerb].astype(np.float64), street,
                                           t_hi[kerb].astype(np.float64), t_lo[kerb].astype(np.float64))
@@ -365,13 +427,48 @@ class Hits:
 DISTANCE_BANDS = (6.0, 10.0, 15.0, 25.0, 40.0)  # cast nearest band first, so that occluded pairs are skipped
 
 
+def _offset_span(rays: Rays, az_lo: np.ndarray, az_hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per window ``[az_lo, az_hi]`` (radians, ``(P,)``): the middle ``(P, 3)`` of the box that holds the origin
+    offsets of every ray in the columns it spans and that box's half-diagonal ``(P,)`` (metres)."""
+    h, w = rays.shape
+    per = rays.offsets.reshape(3, h, w)
+    order = np.argsort(rays.col_az, kind="stable")
+    lo_col, hi_col = (np.concatenate([v[:, order]] * 2, axis=1).astype(np.float64)  # doubled: wrapped windows
+                      for v in (per.min(axis=1), per.max(axis=1)))
+    az_sorted = rays.col_az[order]
+    lo = np.mod(az_lo - rays.margin_az, TWO_PI)
+    span = np.minimum(az_hi - az_lo + 2 * rays.margin_az, TWO_PI)
+    k0 = np.searchsorted(az_sorted, lo, side="left")
+    k1 = np.searchsorted(np.concatenate([az_sorted, az_sorted + TWO_PI]), lo + span, side="right")
+    k0 = np.clip(k0 - 1, 0, 2 * w - 1)  # one column more on each side
+    k1 = np.clip(np.maximum(k1 + 1, k0 + 1), 1, 2 * w)
+    full = span >= TWO_PI - 1e-9
+    k0[full], k1[full] = 0, w
+    mins, maxs = [lo_col], [hi_col]  # sparse tables: level j holds min / max over 2^j columns
+    while (1 << len(mins)) <= w:
+        j = 1 << (len(mins) - 1)
+        mins.append(np.minimum(mins[-1][:, :-j], mins[-1][:, j:]))
+        maxs.append(np.maximum(maxs[-1][:, :-j], maxs[-1][:, j:]))
+    length = np.minimum(k1 - k0, w)
+    level = np.floor(np.log2(np.maximum(length, 1))).astype(int)
+    lo_v = np.empty((3, len(k0)))
+    hi_v = np.empty((3, len(k0)))
+    for j in np.unique(level):
+        m = np.flatnonzero(level == j)
+        a, b = k0[m], k0[m] + length[m] - (1 << j)
+        lo_v[:, m] = np.minimum(mins[j][:, a], mins[j][:, b])
+        hi_v[:, m] = np.maximum(maxs[j][:, a], maxs[j][:, b])
+    return ((lo_v + hi_v) / 2).T, np.linalg.norm(hi_v - lo_v, axis=0) / 2 + 1e-3
+
+
 def cast(rays: Rays, prims: Primitives, street: Street, max_range: float, rng: np.random.Generator,
          pad: float, blocked: np.ndarray | None = None) -> Hits:
     """Nearest hit of every ray with the ground and the primitives, up to ``max_range`` metres.
 
-    ``pad`` (metres) enlarges each footprint for culling (use the largest emitter offset plus a margin); ``rng``
-    draws the canopy depths and fence pass-throughs. ``blocked`` ``(H*W,)`` optionally gives ranges of fixed
-    obstacles (the ego body; inf where none): those rays report prim ``BLOCKED``.
+    ``pad`` (metres) enlarges each footprint for culling (use the largest emitter offset plus a margin; per-ray
+    origin ``rays.offsets`` are accounted for here); ``rng`` draws the canopy depths and fence pass-throughs.
+    ``blocked`` ``(H*W,)`` optionally gives ranges of fixed obstacles (the ego body; inf where none): those rays
+    report prim ``BLOCKED``.
     """
     h, w = rays.shape
     best, prim, normal = cast_ground(rays, street, max_range)
@@ -379,6 +476,13 @@ def cast(rays: Rays, prims: Primitives, street: Street, max_range: float, rng: n
         mine = blocked < best
         best[mine], prim[mine] = blocked[mine], BLOCKED
     el_lo, el_hi, az_lo, az_hi, d_min = angular_bounds(prims.center, prims.half, prims.yaw, pad)
+    if rays.offsets is not None and len(prims.center):
+        # rays start from moved origins: cull each primitive from the middle of the origins of the columns its
+        # window spans, with its footprint padded by their spread (so thin poles keep tight windows)
+        reach = float(np.linalg.norm(rays.offsets, axis=0).max())
+        _, _, a_lo, a_hi, _ = angular_bounds(prims.center, prims.half, prims.yaw, pad + reach)  # every column
+        ref, spread = _offset_span(rays, a_lo, a_hi)  # that may see it
+        el_lo, el_hi, az_lo, az_hi, d_min = angular_bounds(prims.center - ref, prims.half, prims.yaw, pad + spread)
     near = (d_min < max_range) & (el_hi >= rays.row_elev[0] - rays.margin_el) & \
         (el_lo <= rays.row_elev[-1] + rays.margin_el)
     band = np.searchsorted(np.asarray(DISTANCE_BANDS), d_min)
@@ -398,14 +502,13 @@ def cast(rays: Rays, prims: Primitives, street: Street, max_range: float, rng: n
 def _surface_points(rays: Rays, prims: Primitives, prim: np.ndarray, t: np.ndarray, normal: np.ndarray) -> np.ndarray:
     """Unit-frame hit points ``(3, H*W)`` of the rays that hit primitives (0 elsewhere); writes those rays' street
     normals into ``normal`` ``(3, H*W)``."""
-    w = rays.shape[1]
     local = np.zeros_like(normal)
     hit = np.flatnonzero(prim >= 0)
     shape = prims.shape[prim[hit]]
     for s in np.unique(shape):
         r = hit[shape == s]
         p = prim[r]
-        ol, dl = prims.to_local(p, rays.origins.take(r // w, axis=1), rays.dirs.take(r, axis=1))
+        ol, dl = prims.to_local(p, rays.ray_origins(r), rays.dirs.take(r, axis=1))
         local[:, r] = pts = np.stack([ol[k] + t[r] * dl[k] for k in range(3)])
         normal[:, r] = prims.to_street(p, local_normals(int(s), pts))
     return local
@@ -419,7 +522,7 @@ def _cast_group(rays: Rays, prims: Primitives, shape: int, ids: np.ndarray, wind
     idx = ids[sel]
     visible = d_min[idx] < best[ray]  # not behind what the ray already hit
     idx, row, ray = idx[visible], row[visible], ray[visible]
-    ol, dl = prims.to_local(idx, rays.origins.take(row, axis=1), rays.dirs.take(ray, axis=1))
+    ol, dl = prims.to_local(idx, rays.ray_origins(ray, row), rays.dirs.take(ray, axis=1))
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         t_in, t_out = KERNELS[shape](ol, dl)
     hit = (t_in <= t_out) & (t_out > 0)

@@ -45,7 +45,7 @@ SOLID, FACADE, VEGETATION, POROUS, RETRO, CABIN = range(6)
 LABELS: dict[str, int] = {
     "unlabeled": 0, "car": 10, "road": 40, "sidewalk": 48, "building": 50, "fence": 51, "other-structure": 52,
     "vegetation": 70, "trunk": 71, "terrain": 72, "pole": 80, "traffic-sign": 81, "person": 30,
-    "moving-car": 252, "moving-person": 254,
+    "moving-car": 252, "moving-person": 254, "bicycle": 11, "other-vehicle": 20, "other-object": 99,
 }
 
 
@@ -60,12 +60,19 @@ class SceneConfig:
     ``cross_street_width_m``. Lots: ``setback_m`` (sidewalk to facade), ``building_width_m`` /
     ``building_height_m`` / ``building_depth_m``, ``building_gap_prob`` (open lot), ``recess_prob`` (per facade
     part), ``fence_prob`` (fence, wall or hedge on the property line), ``background_distance_m`` (second row of
-    buildings). Objects: ``parked_cars``, ``moving_cars``, ``trees``, ``bushes``, ``poles``, ``pedestrians``. Ego:
-    ``ego_speed_m`` per frame, ``ego_lane_offset_m`` right of the centre line. ``max_range_m``: drop returns
-    beyond this (None: the sensor's own limit).
+    buildings). Objects: ``parked_cars``, ``moving_cars``, ``trees``, ``bushes``, ``poles``, ``pedestrians``,
+    ``clutter`` (street furniture on the sidewalk: bins, bollards, cabinets, parked bicycles, planters), of which
+    ``van_prob`` of the parked cars are vans. Ego: ``ego_speed_m`` per frame, ``ego_lane_offset_m`` right of the
+    centre line. ``max_range_m``: drop returns beyond this (None: the sensor's own limit).
+
+    Per-sequence randomisation (each sequence draws its own values, from its own stream): ``road_crown_m`` (the
+    road surface's drop from the centre line to the gutters, parabolic, so the street is cambered and a car in
+    its lane rolls by ~0.3-1 deg; ``(0, 0)``: flat) and ``density_jitter`` (a log-uniform factor on every object
+    density above, so some streets are crowded and some empty; ``(1, 1)``: none).
 
     The defaults are tuned so that simulated HDL-64E scans match the real KITTI urban scans in
-    ``shared/data/real/kitti-hdl64`` (empty-pixel fraction, median range, near/far split; tests/simulate).
+    ``shared/data/real/kitti-hdl64`` (``benchmarks/bench_sim_realism.py``; tests/simulate).
+    :meth:`legacy` gives the first simulator's streets.
     """
 
     street_width_m: float = 9.0
@@ -82,8 +89,8 @@ class SceneConfig:
     cross_street_width_m: float = 9.0
     parked_cars: float = 6.0
     moving_cars: float = 1.5
-    trees: float = 14.0
-    bushes: float = 15.0
+    trees: float = 20.0
+    bushes: float = 25.0
     poles: float = 4.0
     pedestrians: float = 3.0
     fence_prob: float = 0.6
@@ -92,6 +99,16 @@ class SceneConfig:
     ego_speed_m: float = 1.0
     ego_lane_offset_m: float = 1.5
     max_range_m: float | None = None
+    clutter: float = 8.0
+    van_prob: float = 0.15
+    road_crown_m: tuple[float, float] = (0.0, 0.0)
+    density_jitter: tuple[float, float] = (0.7, 1.4)
+
+    @classmethod
+    def legacy(cls, **changes) -> "SceneConfig":
+        """The streets of the first simulator (flat roads, no clutter, fixed densities)."""
+        return cls(**{**dict(parked_cars=6.0, trees=14.0, bushes=15.0, poles=4.0, pedestrians=3.0, clutter=0.0,
+                             van_prob=0.0, road_crown_m=(0.0, 0.0), density_jitter=(1.0, 1.0)), **changes})
 
     def lead_m(self) -> float:
         """Street length before the ego's first and after its last position (beyond any return), metres."""
@@ -131,6 +148,8 @@ class Scene:
     length_m: float
     cross_streets: np.ndarray
     config: SceneConfig
+    crown: float = 0.0
+    density: float = 1.0
 
     def __len__(self) -> int:
         return len(self.shape)
@@ -171,12 +190,13 @@ class _Builder:
         self.next_instance += 1
         return self.next_instance - 1
 
-    def build(self, slope: np.ndarray, radius: float, length_m: float, cross: np.ndarray) -> Scene:
+    def build(self, slope: np.ndarray, radius: float, length_m: float, cross: np.ndarray, config: SceneConfig,
+              crown: float = 0.0, density: float = 1.0) -> Scene:
         shape, center, half, yaw, vel, surface, label, inst, refl = zip(*self.rows)
         return Scene(np.array(center, float), np.array(half, float), np.array(yaw, float), np.array(vel, float),
                      np.array(shape, np.int64), np.array(surface, np.int64), np.array(label, np.int64),
                      np.array(inst, np.int64), np.clip(np.array(refl, np.float32), 0.02, 1.0), slope, radius,
-                     length_m, cross, self.cfg)
+                     length_m, cross, config, crown, density)
 
 
 def _poisson_positions(rng: np.random.Generator, per_100m: float, x0: float, x1: float) -> np.ndarray:
@@ -190,11 +210,16 @@ def _free(x: float, cross: np.ndarray, margin: float) -> bool:
     return not len(cross) or bool(np.min(np.abs(cross - x)) > margin)
 
 
-def _add_car(b: _Builder, x: float, y: float, heading: float, speed: float) -> None:
-    """A car (chamfered body + raked cabin, ~4.4 x 1.8 x 1.5 m) with its centre line at ``(x, y)``."""
+def _add_car(b: _Builder, x: float, y: float, heading: float, speed: float, van: bool = False) -> None:
+    """A car (chamfered body + raked cabin, ~4.4 x 1.8 x 1.5 m) with its centre line at ``(x, y)``; a van is
+    ~5.2 x 2.0 x 2.1 m."""
     rng = b.rng
-    length, width, height = rng.uniform(3.8, 4.9), rng.uniform(1.7, 1.9), rng.uniform(1.40, 1.65)
-    clearance, belt = rng.uniform(0.18, 0.3), rng.uniform(0.85, 1.0)
+    if van:
+        length, width, height = rng.uniform(4.8, 5.8), rng.uniform(1.9, 2.05), rng.uniform(1.9, 2.4)
+        clearance, belt = rng.uniform(0.2, 0.32), rng.uniform(1.05, 1.2)
+    else:
+        length, width, height = rng.uniform(3.8, 4.9), rng.uniform(1.7, 1.9), rng.uniform(1.40, 1.65)
+        clearance, belt = rng.uniform(0.18, 0.3), rng.uniform(0.85, 1.0)
     c, s = np.cos(heading), np.sin(heading)
     vel = (speed * c, speed * s, 0.0)
     kw = dict(yaw=heading, velocity=vel, instance=b.instance_id(), label="moving-car" if speed else "car")
@@ -238,6 +263,31 @@ def _add_pedestrian(b: _Builder, x: float, y: float, speed: float) -> None:
     b.add(CYLINDER, (x, y, 0.43 * scale), (0.17, 0.12, 0.43 * scale), **kw)
     b.add(CYLINDER, (x, y, 1.15 * scale), (0.22, 0.15, 0.29 * scale), **kw)
     b.add(SPHERE, (x, y, 1.58 * scale), (0.1, 0.1, 0.12), **kw)
+
+
+def _add_clutter(b: _Builder, x: float, y: float, side: float) -> None:
+    """One piece of street furniture on the sidewalk at ``(x, y)``: a wheelie bin, a bollard, a utility cabinet,
+    a parked bicycle or a planter with a shrub."""
+    rng = b.rng
+    kind = rng.choice(5, p=[0.3, 0.2, 0.15, 0.2, 0.15])
+    yaw = rng.uniform(-0.3, 0.3)
+    if kind == 0:
+        hx, hy, h = rng.uniform(0.25, 0.4), rng.uniform(0.25, 0.4), rng.uniform(0.9, 1.2)
+        b.add(BOX, (x, y, h / 2), (hx, hy, h / 2), yaw=yaw, label="other-object", reflectance=rng.uniform(0.1, 0.5))
+    elif kind == 1:
+        h = rng.uniform(0.7, 1.1)
+        b.add(CYLINDER, (x, y, h / 2), (0.08, 0.08, h / 2), label="pole", reflectance=rng.uniform(0.2, 0.5))
+    elif kind == 2:
+        h = rng.uniform(1.0, 1.5)
+        b.add(BOX, (x, y, h / 2), (rng.uniform(0.3, 0.6), rng.uniform(0.15, 0.3), h / 2), yaw=yaw,
+              label="other-structure", reflectance=rng.uniform(0.2, 0.45))
+    elif kind == 3:
+        b.add(BOX, (x, y, 0.5), (0.85, 0.05, 0.5), yaw=yaw, label="bicycle", reflectance=rng.uniform(0.1, 0.4))
+    else:
+        r = rng.uniform(0.3, 0.6)
+        b.add(CYLINDER, (x, y, 0.3), (r, r, 0.3), label="other-structure", reflectance=0.3)
+        b.add(SPHERE, (x, y, 0.6 + 0.5 * r), (r * 1.2, r * 1.2, r), label="vegetation", surface=VEGETATION,
+              reflectance=rng.uniform(0.3, 0.5))
 
 
 def _add_boundary(b: _Builder, x0: float, x1: float, y: float) -> None:
@@ -308,11 +358,16 @@ def _street_side(b: _Builder, side: float, x0: float, x1: float, cross: np.ndarr
                   reflectance=rng.uniform(0.3, 0.5))
     for px in _poisson_positions(rng, cfg.pedestrians, x0, x1):
         _add_pedestrian(b, px, side * rng.uniform(curb + 0.5, walk - 0.3), rng.choice([0.0, 0.14, -0.14]))
+    if cfg.clutter > 0:  # (no draw when off: the first simulator's streams stay as they were)
+        for cx in _poisson_positions(rng, cfg.clutter, x0, x1):
+            if _free(cx, cross, cw):
+                _add_clutter(b, cx, side * rng.uniform(curb + 0.3, walk - 0.2), side)
     spacing = 100.0 / max(cfg.parked_cars, 1e-6)  # mean; at least 5 m (a car and a gap)
     x = x0 + rng.uniform(0.0, spacing)
     while x < x1:  # parked cars along the kerb, mostly facing the traffic direction
         if _free(x, cross, cfg.cross_street_width_m / 2 + 3.0):
-            _add_car(b, x, side * (curb - 1.0), 0.0 if rng.random() < 0.7 else np.pi, 0.0)
+            van = cfg.van_prob > 0 and rng.random() < cfg.van_prob
+            _add_car(b, x, side * (curb - 1.0), 0.0 if rng.random() < 0.7 else np.pi, 0.0, van)
         x += 5.0 + rng.exponential(max(spacing - 5.0, 1e-6))
 
 
@@ -345,12 +400,19 @@ def generate_scene(config: SceneConfig, seed: int, sequence: int = 0, frames: in
     """
     ego_x = config.lead_m()
     n_tiles = int(np.ceil((2 * ego_x + max(frames - 1, 0) * config.ego_speed_m) / TILE_M))
+    extra = rng_stream(seed, sequence, 7)  # per-sequence randomisation (its own stream)
+    crown = float(extra.uniform(*config.road_crown_m))
+    lo, hi = config.density_jitter
+    density = float(np.exp(extra.uniform(np.log(lo), np.log(hi))))
+    built = config if density == 1.0 else dataclasses.replace(
+        config, **{k: getattr(config, k) * density for k in ("parked_cars", "trees", "bushes", "poles",
+                                                              "pedestrians", "clutter")})
     cross = []
     for i in range(n_tiles + 1):  # one tile more: the last tile's lots already respect the next cross street
         rng = rng_stream(seed, sequence, 1, i)
         cross.extend(rng.uniform(i * TILE_M, (i + 1) * TILE_M, rng.poisson(TILE_M / config.cross_street_spacing_m)))
     cross = np.sort(np.array(cross, dtype=float))
-    b = _Builder(rng_stream(seed, sequence, 2, 0), config)
+    b = _Builder(rng_stream(seed, sequence, 2, 0), built)
     for i in range(n_tiles):
         b.rng = rng_stream(seed, sequence, 2, i)  # each tile its own stream
         x0, x1 = i * TILE_M, (i + 1) * TILE_M
@@ -362,7 +424,7 @@ def generate_scene(config: SceneConfig, seed: int, sequence: int = 0, frames: in
     lo, hi = config.curve_radius_m
     radius = np.exp(rng.uniform(np.log(lo), np.log(hi)))
     radius = max(radius, (n_tiles * TILE_M + 2 * ego_x) / (2 * np.pi))  # the arc never comes back into view
-    return b.build(slope, float(radius * rng.choice([-1.0, 1.0])), n_tiles * TILE_M, cross)
+    return b.build(slope, float(radius * rng.choice([-1.0, 1.0])), n_tiles * TILE_M, cross, config, crown, density)
 
 
 def road_paint(config: SceneConfig, x: np.ndarray, y: np.ndarray) -> np.ndarray:

@@ -9,7 +9,8 @@ from flashsr.train.loop import TrainingError, train
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", required=True, help="YAML config (see configs/)")
+    p.add_argument("--config", required=True, help="YAML config file, or the name of a shipped config (flash_tiny_sim, flash_small_res_sim, ...; "
+                        "they live in flashsr/configs/)")
     p.add_argument("overrides", nargs="*", metavar="key=value",
                    help="dotted overrides parsed as YAML, e.g. train.epochs=3 data.root=/data/kitti")
     p.add_argument("--resume", action="store_true",

@@ -77,8 +77,10 @@ class DataConfig:
     ``<out_dir>/split/``) or both ``train_list`` and ``val_list`` (``flashsr split`` output; ``root`` then
     overrides the lists' root). ``sensor`` is a built-in name, a sensor YAML path or a mapping. ``range_window``
     (metres) empties pixels outside it in inputs and targets (FLASH: 2-80 m); null keeps everything.
-    ``val_frames`` caps the validation set (its first frames). ``batch_size`` is per process. ``cache`` keeps every
-    frame in memory after its first read (small data sets; needs ``workers: 0``, whose process lives on).
+    ``val_frames`` caps the validation set (its first frames). ``batch_size`` is per process. ``cache``: ``memory``
+    (or ``true``) keeps every frame in memory after its first read (small data sets; needs ``workers: 0``, whose
+    process lives on); ``disk`` projects every frame once into a memory-mapped stack in ``cache_dir`` (default
+    ``$FLASHSR_CACHE`` or ``~/.cache/flashsr``) that workers and later runs share (thousands of frames).
     ``encoding``: the network space of the ranges, ``log`` = ``log1p(r/80)`` (TULIP/FLASH) or ``linear`` = ``r/100``
     (LiDAR-SR); stored in the checkpoint, so inference encodes the same way.
     """
@@ -95,7 +97,8 @@ class DataConfig:
     batch_size: int = 8
     workers: int = 2
     val_frames: int | None = None
-    cache: bool = False
+    cache: bool | Literal["none", "memory", "disk"] = False
+    cache_dir: str | None = None
     simulate: SimulateConfig | None = None
     encoding: Literal["log", "linear"] = "log"
 
@@ -114,8 +117,9 @@ class DataConfig:
                "data.range_window", f"need 0 <= min < max, got {self.range_window}")
         _check(self.batch_size >= 1, "data.batch_size", "must be >= 1")
         _check(self.workers >= 0, "data.workers", "must be >= 0")
-        _check(not (self.cache and self.workers), "data.cache", "needs data.workers=0 (worker processes are "
-                                                               "restarted every epoch and would lose their cache)")
+        _check(not (self.cache in (True, "memory") and self.workers), "data.cache",
+               "memory needs data.workers=0 (worker processes are restarted every epoch and would lose their "
+               "cache); use data.cache=disk with workers")
         _check(self.val_frames is None or self.val_frames >= 1, "data.val_frames", "must be >= 1 or null")
 
 
@@ -205,6 +209,10 @@ class Config:
                f"the tulip schedule needs warmup_epochs < train.epochs ({self.train.epochs})")
         _check(self.train.loss != "l1_log" or self.data.encoding == "log", "train.loss",
                "l1_log is L1 on log1p(r/80); with data.encoding=linear use l1_m (LiDAR-SR's L1 on r/100, x100)")
+        kw = self.model.kwargs
+        if kw.get("residual") is not None:  # the residual base converts network space <-> metres itself
+            _check(kw.setdefault("encoding", self.data.encoding) == self.data.encoding, "model.kwargs.encoding",
+                   f"must equal data.encoding ({self.data.encoding!r}) for a residual model")
 
 
 def _type_name(tp: Any) -> str:
@@ -292,11 +300,31 @@ def config_from_dict(data: dict[str, Any], overrides: list[str] = ()) -> Config:
         raise ConfigError(str(e)) from None
 
 
+#: The training configs shipped inside the package (``flashsr train --config NAME`` finds them by name).
+PACKAGED_CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+def packaged_configs() -> list[str]:
+    """Names of the shipped configs (``flash_tiny_sim``, ...)."""
+    return sorted(p.stem for p in PACKAGED_CONFIGS.glob("*.yaml"))
+
+
+def resolve_config(spec: "str | Path") -> Path:
+    """A config file: ``spec`` itself when it is a file, else the shipped config of that name (``.yaml``
+    optional); ``ConfigError`` listing the shipped names otherwise."""
+    path = Path(spec)
+    if path.is_file():
+        return path
+    packaged = PACKAGED_CONFIGS / (path.name if path.suffix == ".yaml" else f"{path.name}.yaml")
+    if len(path.parts) == 1 and packaged.is_file():
+        return packaged
+    raise ConfigError(f"{spec}: no such config file, and not a shipped config ({', '.join(packaged_configs())})")
+
+
 def load_config(path: "str | Path", overrides: list[str] = ()) -> Config:
-    """Read ``path`` (YAML, ``yaml.safe_load``), apply ``overrides`` (``"a.b=value"``) and validate."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such config file")
+    """Read ``path`` (a YAML file or a shipped config's name, :func:`resolve_config`; ``yaml.safe_load``), apply
+    ``overrides`` (``"a.b=value"``) and validate."""
+    path = resolve_config(path)
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as e:

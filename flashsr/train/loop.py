@@ -45,7 +45,8 @@ from flashsr.train.distributed import DistInfo
 from flashsr.train.schedule import learning_rate
 
 #: Keys that may differ between a run and its ``--resume`` (they do not change the numbers).
-RESUME_FREE_KEYS = {"train.device", "train.log_every", "train.tensorboard", "data.workers", "data.cache"}
+RESUME_FREE_KEYS = {"train.device", "train.log_every", "train.tensorboard", "data.workers", "data.cache",
+                    "data.cache_dir"}
 
 
 class TrainingError(RuntimeError):
@@ -149,7 +150,7 @@ def build_data(cfg: Config, out: Path, info: DistInfo) -> tuple[DataLoader, Data
     if len(val_files) < info.world:
         raise TrainingError(f"{len(val_files)} validation frame(s) for {info.world} processes; need one each")
     common = dict(sensor=sensor, factor=d.factor, range_window=d.range_window, seed=cfg.train.seed, cache=d.cache,
-                  encoding=d.encoding)
+                  encoding=d.encoding, cache_dir=d.cache_dir)
     train_ds = RangePairDataset(train_files, augment=Augment(**dataclasses.asdict(d.augment)), **common)
     val_ds = Subset(RangePairDataset(val_files, **common), range(info.rank, len(val_files), info.world))
     sampler = DistributedSampler(train_ds, num_replicas=info.world, rank=info.rank, shuffle=True,
@@ -264,10 +265,17 @@ def _test_halt(spec: str | None, step: int) -> None:
 def train(cfg: Config, resume: bool = False) -> dict[str, Any]:
     """Train ``cfg``'s model; returns ``{"out_dir", "epoch", "step", "best_mae", "last_val"}``.
 
+    On CPU, glibc is told to keep freed heap memory (:func:`flashsr.bench.keep_freed_memory`): on this project's
+    2-core VM that made steps several times faster (``benchmarks/README.md``, training throughput).
+
     Raises :class:`TrainingError` for a run that cannot start (unwritable or full output directory, existing run,
     no batches) or that diverged (non-finite loss; the last good checkpoint is kept).
     """
     info = distributed.setup(cfg.train.device)
+    if info.device.type == "cpu":
+        from flashsr.bench import keep_freed_memory
+
+        keep_freed_memory()  # page faults for re-allocated activations cost more than the steps here (README)
     try:
         return _train(cfg, resume, info)
     finally:
@@ -322,7 +330,7 @@ def _train(cfg: Config, resume: bool, info: DistInfo) -> dict[str, Any]:
               f"{steps_per_epoch} steps per epoch, epochs {start_epoch + 1}-{t.epochs}, out {out}", flush=True)
 
     if t.val_baseline and not resume:
-        baseline = validate(create_model(t.val_baseline, upscale=cfg.data.factor), val_loader, sensor,
+        baseline = validate(create_model(t.val_baseline, upscale=cfg.data.factor, encoding=cfg.data.encoding), val_loader, sensor,
                             cfg.data.factor, info, autocast, cfg.data.encoding)
         if main:
             log.write({"step": 0, "epoch": 0, "baseline": t.val_baseline,

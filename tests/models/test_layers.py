@@ -9,8 +9,9 @@ from hypothesis import strategies as st
 
 from flashsr.models.flash import FrequencyAwareAttention, irfft2_matmul, rfft2_matmul
 from flashsr.models.layers import (CBAM, DropPath, Dropout, PatchEmbed, PatchExpanding, PatchMerging, PatchUnmerging,
-                                   PixelShuffleHead, SwinBlock, WindowAttention, effective_window,
-                                   relative_position_index, shifted_window_mask, window_partition, window_reverse)
+                                   PixelShuffleHead, SwinBlock, WindowAttention, compile_friendly_cache,
+                                   effective_window, relative_position_index, shifted_window_mask, window_partition,
+                                   window_reverse)
 
 
 @settings(max_examples=25, deadline=None)
@@ -113,6 +114,58 @@ def test_bias_cache_follows_weight_updates():
         out = attn.forward_map(x, (1, 2))
         attn.relative_position_bias_table.add_(1.0 + torch.randn_like(attn.relative_position_bias_table))
         assert not torch.allclose(out, attn.forward_map(x, (1, 2)))
+
+
+
+# ------------------------------------------------------------------------------ shared caches vs inference mode
+
+def test_cache_built_under_inference_mode_is_usable_by_autograd():
+    """A builder's first call under ``inference_mode`` must not hand inference tensors to later training."""
+    @compile_friendly_cache
+    def index(n: int) -> torch.Tensor:
+        return torch.arange(n).flip(0)
+
+    with torch.inference_mode():
+        first = index(5)
+    assert not first.is_inference()
+    w = torch.randn(5, requires_grad=True)
+    w.index_select(0, index(5)).square().sum().backward()  # index_select saves the index for backward
+    assert torch.equal(w.grad, 2 * w.detach())
+    assert index(5) is first  # still one shared, cached tensor
+
+
+def test_cache_keys_default_dtype_and_skips_tensor_modes():
+    @compile_friendly_cache
+    def zeros(n: int) -> torch.Tensor:
+        return torch.zeros(n)
+
+    with torch.device("meta"):
+        assert zeros(3).is_meta  # built there, not kept
+    assert zeros(3).device.type == "cpu" and zeros(3).dtype == torch.float32
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        assert zeros(3).dtype == torch.float64
+    finally:
+        torch.set_default_dtype(old)
+    assert zeros(3).dtype == torch.float32
+
+
+@pytest.mark.parametrize("backend", ["torch", "matmul"])
+def test_training_after_inference_of_same_size(backend):
+    """The reliability issue's reproduction: predict under ``inference_mode``, then train a fresh model of the same
+    size in the same process (window indices, masks and DFT matrices come from the shared caches). The map size is
+    used by no other test, so the caches are first filled here, under ``inference_mode``."""
+    from flashsr.models import create_model
+    size = (4, 640) if backend == "torch" else (4, 896)
+    x = torch.rand(1, 1, *size)
+    with torch.inference_mode():
+        create_model("flash_tiny", img_size=size, fft_backend=backend).eval()(x)
+    model = create_model("flash_tiny", img_size=size, fft_backend=backend).train()
+    model(x).mean().backward()
+    assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
+    with torch.inference_mode():  # and back: inference after training still works
+        assert model.eval()(x).shape == (1, 1, 16, size[1])
 
 
 def test_patch_embed_circular_padding():

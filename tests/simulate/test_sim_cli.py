@@ -86,3 +86,17 @@ def test_overrides_and_other_sensors(tmp_path):
     assert len(find_scans(out)) == 2 and not list(out.rglob("*.label"))
     a, b = (read_scan(out / f"sequences/{s:02d}/velodyne/000000.bin") for s in (0, 1))
     assert len(a) != len(b) or not np.array_equal(a, b)  # one scene per sequence
+
+
+def test_legacy_preset(tmp_path):
+    """``--preset legacy`` writes the first simulator's scans (one ray per column) and records its configs."""
+    out = tmp_path / "legacy"
+    assert main(["simulate", "--frames", "1", "--seed", "7", "--preset", "legacy", "--no-labels",
+                 "--out", str(out)]) == 0
+    from flashsr.simulate import NoiseConfig, SceneConfig
+    pts = read_scan(out / "sequences/00/velodyne/000000.bin")
+    want = simulate_scan("hdl64e-kitti", seed=7, scene_config=SceneConfig.legacy(), noise=NoiseConfig.legacy())
+    assert np.array_equal(pts, want.points) and len(pts) < 65_000
+    meta = json.loads((out / "simulation.json").read_text())
+    assert meta["noise_config"]["firings_per_rev"] is None and meta["scene_config"]["clutter"] == 0
+    assert main(["simulate", "--frames", "1", "--seed", "7", "--no-labels", "--out", str(out)]) == 2  # not a resume

@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from flashsr.simulate.noise import NoiseConfig, apply_returns, detection_prob, glass, occluded, ray_directions
+from flashsr.simulate.noise import (LEGACY_SELF_OCCLUSION, NoiseConfig, apply_returns, detection_prob, glass, occluded,
+                                    ray_directions)
 
 CFG = NoiseConfig()
 
@@ -42,11 +43,14 @@ def test_glass_acts_per_pane():
 
 
 def test_self_occlusion_hides_only_low_rear_and_hood_directions():
+    """The rectangular table (the first simulator's ego model, now off by default: ``ego_body`` replaces it)."""
     elev = np.radians([-24.0, -18.0, 0.0])
     az = np.radians([180.0, 0.0, 90.0])
-    hidden = occluded(elev, az, CFG)
+    hidden = occluded(elev, az, NoiseConfig(self_occlusion=LEGACY_SELF_OCCLUSION))
     assert hidden.tolist() == [[True, True, False], [True, False, False], [False, False, False]]
-    assert not occluded(elev, az, NoiseConfig(self_occlusion=())).any()
+    assert not occluded(elev, az, CFG).any()  # default: no table
+    per_ray = occluded(elev, np.broadcast_to(az, (3, 3)), NoiseConfig.legacy())  # per-ray azimuths
+    assert per_ray.tolist() == hidden.tolist()
 
 
 def test_ray_jitter_is_small_and_directions_unit():

@@ -25,9 +25,11 @@ def test_default_scenes_match_real_kitti_statistics(real_data):
     Tolerance: the simulated mean of each statistic must lie inside the range spanned by the real scans, widened by
     25% of that range on each side. The real scans come from only three places (five are consecutive frames of one
     drive), so their range understates how much KITTI urban scenes vary; asking for more than "inside the real
-    spread" would fit the simulator to three streets. Measured when tuned (real min-max, real mean / sim mean):
-    empty 0.216-0.287, 0.236 / 0.250; median 7.24-9.19 m, 7.80 / 7.79 m; 0-30 m 0.932-0.984, 0.968 / 0.967;
-    30-60 m 0.015-0.061, 0.029 / 0.028.
+    spread" would fit the simulator to three streets. Measured (real min-max, real mean / sim mean with the
+    defaults; the first simulator, ``--preset legacy``, in brackets): empty 0.216-0.287, 0.236 / 0.226 (0.250);
+    median 7.24-9.19 m, 7.80 / 7.47 m (7.79); 0-30 m 0.932-0.984, 0.968 / 0.968 (0.967); 30-60 m 0.015-0.061,
+    0.029 / 0.025 (0.028). The statistics of the sim-to-real work (point count, collisions, empty runs, the ego
+    shadow, range jumps) are in test_sim_sensor_model.py and benchmarks/bench_sim_realism.py.
     Each simulated scan must also be plausible on its own (empty 0.1-0.45, median 4-16 m).
     """
     files = sorted((real_data / "kitti-hdl64").glob("*.bin"))

@@ -4,7 +4,7 @@ import pytest
 
 from flashsr.projection import point_rows, project, rings_from_scan_order, rows_from_rings
 from flashsr.sensors import get_sensor
-from flashsr.simulate import LABELS, SceneConfig, Simulator, generate_scene, simulate_scan
+from flashsr.simulate import LABELS, NoiseConfig, SceneConfig, Simulator, generate_scene, simulate_scan
 from flashsr.simulate.scene import CAR_BODY
 
 
@@ -36,15 +36,28 @@ def test_points_images_and_labels_agree(scan):
     assert (pts[:, 3] >= 0).all() and (pts[:, 3] <= 1).all() and 0.15 < pts[:, 3].mean() < 0.45
     r = np.linalg.norm(pts[:, :3] - np.column_stack([np.zeros((len(pts), 2)), sensor.row_heights_m()[scan.rows]]),
                        axis=1)
-    cols = np.flatnonzero(scan.range_image.ravel() > 0) % sensor.width
-    assert np.allclose(np.sort(scan.range_image[scan.range_image > 0]), np.sort(r), atol=1e-4)
-    assert len(cols) == len(pts)
+    # ~2 firings per pixel: the sensor-layout image keeps the last point of each pixel in native order, exactly
+    # what projecting the points with their own rows gives ("last point wins", like TULIP on real scans)
+    again = project(pts, sensor, rows=scan.rows)
+    assert (np.abs(again.range - scan.range_image) < 1e-4).mean() > 0.999
+    filled = again.index >= 0
+    assert np.allclose(r[again.index[filled]], scan.range_image[filled], atol=1e-4)
     found = point_rows(pts, sensor)  # (it drops near points of the top beams, -1: their first guess is off-table)
     assert (found[found >= 0] == scan.rows[found >= 0]).mean() > 0.999
     classes = set(np.unique(scan.labels & 0xFFFF).tolist())
     assert {"road", "sidewalk", "building", "car", "vegetation"} <= {k for k, v in LABELS.items() if v in classes}
     assert classes <= set(LABELS.values()) and (scan.labels > 0).all()
     assert ((scan.label_image > 0) == (scan.range_image > 0)).all()
+
+
+def test_one_ray_per_column_fills_each_pixel_once():
+    """With ``firings_per_rev=None`` (the first simulator's rays) every point has a pixel of its own."""
+    sensor = get_sensor("hdl64e-kitti")
+    one = simulate_scan("hdl64e-kitti", seed=0, noise=NoiseConfig(firings_per_rev=None))
+    r = np.linalg.norm(one.points[:, :3] - np.column_stack([np.zeros((len(one.points), 2)),
+                                                            sensor.row_heights_m()[one.rows]]), axis=1)
+    assert np.allclose(np.sort(one.range_image[one.range_image > 0]), np.sort(r), atol=1e-4)
+    assert (one.range_image > 0).sum() == len(one.points) < sensor.beams * sensor.width
 
 
 def test_native_point_order_gives_the_rings(scan):

@@ -1,0 +1,41 @@
+"""Shipped weights by name, as timm's ``pretrained=True``: ``create_model("flash_small", pretrained=True)``.
+
+The catalogue ``flashsr/weights/pretrained.json`` maps a registered model name to the flashsr checkpoint shipped
+for it (``NAME.safetensors`` beside it, which carries its own model kwargs, sensor, factor and encoding), with
+what it was trained on, the command that trained it, what training cost, and its scores on the real KITTI scans
+measured by ``benchmarks/score_shipped.py`` (which rewrites the ``scores`` entries; nothing there is typed in).
+``default`` names the model ``flashsr demo`` and the docs use.
+"""
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+CATALOGUE = WEIGHTS_DIR / "pretrained.json"
+
+
+@lru_cache(maxsize=1)
+def catalogue() -> dict[str, Any]:
+    """``{"default": name, "models": {name: {"file", "trained_on", "command", "cost", "scores", ...}}}``."""
+    return json.loads(CATALOGUE.read_text())
+
+
+def shipped_models() -> dict[str, dict[str, Any]]:
+    """Registered names that have shipped weights, with their catalogue entries."""
+    return catalogue()["models"]
+
+
+def default_model() -> str:
+    """The name of the best shipped model (what ``flashsr demo`` uses)."""
+    return catalogue()["default"]
+
+
+def weights_path(name: str) -> Path:
+    """The shipped checkpoint of ``name``; ``KeyError`` naming the shipped ones when there is none."""
+    models = shipped_models()
+    if name not in models:
+        raise KeyError(f"no shipped weights for {name!r}; shipped: {', '.join(sorted(models))}")
+    return WEIGHTS_DIR / models[name]["file"]
