@@ -1,9 +1,9 @@
 """Score models on the real KITTI scans and on a fresh simulated test sequence, against every interpolation
 baseline: the four headline metrics (TULIP protocol), precision/recall and the per-pixel surface classes.
 
-Every row of the quality ablation in ``benchmarks/README.md`` comes from this script. With ``--catalogue NAME``
-the measured scores of the first model are written into ``flashsr/weights/pretrained.json`` for the shipped
-model ``NAME`` (what ``flashsr models`` prints), so no number there is typed in by hand.
+Every row of the quality ablation in ``benchmarks/README.md`` comes from this script. With ``--catalogue`` the
+measured scores of every listed model that is a shipped one are written into ``flashsr/weights/pretrained.json``
+(what ``flashsr models`` prints), so no number there is typed in by hand.
 
     .venv/bin/python benchmarks/score_models.py runs/RUN/best.safetensors [more models] [--edge-filter 0.5]
 """
@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--edge-filter", type=float, default=None)
     p.add_argument("--sim-root", type=Path, default=Path("runs/sim_test_2026"))
     p.add_argument("--no-sim", action="store_true", help="real scans only")
-    p.add_argument("--catalogue", metavar="NAME", help="write the first model's scores for shipped model NAME")
+    p.add_argument("--catalogue", action="store_true", help="write the scores of the shipped models listed")
     args = p.parse_args(argv)
     extra = ["--edge-filter", str(args.edge_filter)] if args.edge_filter else []
     models = list(dict.fromkeys([*args.models, *BASELINES]))
@@ -83,14 +83,15 @@ def main(argv: list[str] | None = None) -> None:
         print_table(title, table)
     if args.catalogue:
         cat = json.loads(CATALOGUE.read_text())
-        cat["models"][args.catalogue]["scores"] = {
-            title: {k: round(v, 4) for k, v in table[models[0]].items()} for title, table in results.items()}
-        cat["models"][args.catalogue]["scored_with"] = shlex.join(["benchmarks/score_models.py", *(argv or sys.argv[1:])])
+        for name in (m for m in args.models if m in cat["models"]):
+            cat["models"][name]["scores"] = {title: {k: round(v, 4) for k, v in table[name].items()}
+                                             for title, table in results.items()}
+            cat["models"][name]["scored_with"] = shlex.join(["benchmarks/score_models.py",
+                                                             *(argv or sys.argv[1:])])
+            print(f"\nwrote the scores of {name} into {CATALOGUE}")
         tmp = CATALOGUE.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(cat, indent=1) + "\n")
         os.replace(tmp, CATALOGUE)
-        print(f"\nwrote the scores of {models[0]} into {CATALOGUE} ({args.catalogue})")
-
 
 if __name__ == "__main__":
     main()

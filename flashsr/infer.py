@@ -158,7 +158,7 @@ class Upsampler:
                 raise TypeError(f"model overrides {sorted(overrides)} only apply to official .pth checkpoints")
             try:
                 model, meta = load_model(path, device=str(device))
-            except (OSError, ValueError, KeyError, TypeError, RuntimeError) as e:  # safetensors' errors included
+            except Exception as e:  # safetensors' SafetensorError, bad metadata, a state dict that does not fit
                 raise CheckpointError(f"{path}: not a readable flashsr checkpoint ({_reason(e)})") from None
             window = meta.get("range_window")
             return cls(model, sensor=sensor or sensor_from_dict(meta["sensor"]), factor=meta.get("factor"),

@@ -89,3 +89,12 @@ def test_overwrite_replaces_an_earlier_export_never_the_checkpoint(tmp_path, cap
                  "--overwrite"]) == 2
     assert ckpt.read_bytes() == original
     assert sorted(p.name for p in tmp_path.iterdir()) == ["v.pt", "v.safetensors"]
+
+
+def test_onnx_parity_of_a_gated_clamped_residual_model():
+    torch.manual_seed(0)
+    model = create_model("tulip_tiny", residual="bilinear_skip", residual_init="default", residual_gate=0.1,
+                         residual_clamp=True).eval()
+    data = export(model, "onnx", 16, 256)
+    diffs = parity(model, data, "onnx", 16, 256, batches=(1, 2))
+    assert max(diffs.values()) < 1e-4, diffs

@@ -8,7 +8,9 @@ import pytest
 from flashsr.cli import main
 from flashsr.infer import Upsampler
 from flashsr.io import read_scan
+from flashsr.models import create_model
 from flashsr.sensors import get_sensor
+from flashsr.train.checkpoint import save_weights
 
 DRIVE = "2011_09_26/2011_09_26_drive_0001_sync/velodyne_points/data"
 
@@ -67,9 +69,25 @@ def test_refuses_to_overwrite_inputs_or_outputs(scans, tmp_path, capsys):
 
 def test_write_std_needs_mc_and_a_wide_format(scans, tmp_path, capsys):
     good = scans / DRIVE / "kitti_raw_seqA_0000000000.bin"
-    assert main(["upsample", str(good), "-o", str(tmp_path / "o"), "--model", "lidarsr_tiny", "--write-std",
+    ckpt = tmp_path / "lidarsr_tiny.safetensors"  # an (untrained) checkpoint with MC-dropout layers
+    save_weights(ckpt, create_model("lidarsr_tiny"), {"model": "lidarsr_tiny", "model_kwargs": {},
+                                                      "sensor": get_sensor().to_dict(), "factor": 4})
+    assert main(["upsample", str(good), "-o", str(tmp_path / "o"), "--model", str(ckpt), "--write-std",
                  "--mc-samples", "2"]) == 2
-    assert main(["upsample", str(good), "-o", str(tmp_path / "o"), "--model", "lidarsr_tiny", "--write-std",
+    assert main(["upsample", str(good), "-o", str(tmp_path / "o"), "--model", str(ckpt), "--write-std",
                  "--mc-samples", "2", "--format", "npy", "--drop-beams", "4"]) == 0
     pts = np.load(tmp_path / "o" / "kitti_raw_seqA_0000000000.npy")
     assert pts.shape[1] == 5 and (pts[:, 4] >= 0).all()
+
+
+def test_an_untrained_learned_model_is_refused_and_not_checkpoints_say_why(scans, tmp_path, capsys):
+    good = scans / DRIVE / "kitti_raw_seqA_0000000000.bin"
+    assert main(["upsample", str(good), "-o", str(tmp_path / "o"), "--model", "tulip"]) == 2
+    assert "no shipped weights" in capsys.readouterr().err
+    for name, blob in (("passwd", b"root:x:0:0:root:/root:/bin/bash\n"), ("m.safetensors", b"\x00" * 64)):
+        bad = tmp_path / name
+        bad.write_bytes(blob)
+        assert main(["upsample", str(good), "-o", str(tmp_path / "o"), "--model", str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert str(bad) in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "o").exists()

@@ -9,7 +9,7 @@ model:
   kwargs: {residual: bilinear_skip, residual_gate: 0.1, residual_clamp: true}
 data:
   root: runs/sim2k
-  simulate: {sensor: hdl64e-kitti, sequences: 100, frames: 20, seed: 0}
+  simulate: {sensor: hdl64e-kitti, sequences: 100, frames: 20, seed: 0, preset: legacy}
   split: [0.9, 0.05, 0.05]
   sensor: kitti-tulip
   factor: 4

@@ -6,7 +6,7 @@ model:
   name: lidarsr_tiny
 data:
   root: runs/sim
-  simulate: {sensor: hdl64e-kitti, sequences: 10, frames: 12, seed: 0}
+  simulate: {sensor: hdl64e-kitti, sequences: 10, frames: 12, seed: 0, preset: legacy}
   split: [0.8, 0.1, 0.1]
   sensor: kitti-tulip
   factor: 4

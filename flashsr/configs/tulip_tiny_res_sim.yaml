@@ -7,7 +7,7 @@ model:
   kwargs: {residual: bilinear_skip}
 data:
   root: runs/sim2k
-  simulate: {sensor: hdl64e-kitti, sequences: 100, frames: 20, seed: 0}
+  simulate: {sensor: hdl64e-kitti, sequences: 100, frames: 20, seed: 0, preset: legacy}
   split: [0.9, 0.05, 0.05]
   sensor: kitti-tulip
   factor: 4

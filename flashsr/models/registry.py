@@ -36,7 +36,7 @@ def list_models(pattern: str = "*") -> list[str]:
 
 
 def create_model(name: str, *, pretrained: bool = False, residual: str | None = None, residual_init: str = "zero",
-                 residual_gate: float | None = None, residual_clamp: bool = False, **overrides) -> nn.Module:
+                 residual_gate: float | None = None, residual_clamp: "bool | str" = False, **overrides) -> nn.Module:
     """Build registered model ``name``; ``overrides`` replace its default constructor arguments.
 
     ``pretrained=True`` returns the shipped model of that name instead (:mod:`flashsr.models.pretrained`: its

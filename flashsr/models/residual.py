@@ -21,7 +21,9 @@ trained or not, so the model can never be worse than it there. The mask depends 
 ``residual_clamp=True`` (optional) keeps every output between its two bracketing measured ranges where both are
 valid (in network space, which is monotone in metres): a depth edge then takes one surface, the other or a blend,
 never a range beyond both (the large outliers a regression can make), and ground seen at a grazing angle stays
-within the chord. The measured rows are the input exactly; rows with an empty bracket are not clamped.
+within the chord. The measured rows are the input exactly; rows with an empty bracket are not clamped. With
+``residual_clamp="allow_empty"`` an output below the 2 m window edge (:data:`EMPTY_BELOW_M`: an empty pixel, the
+network deleting a point where it expects no return) passes the clamp.
 
 Use it through the registry: ``create_model("tulip_tiny", residual="bilinear_skip")`` (kwargs ``residual``,
 ``residual_init``, ``residual_gate``, ``encoding``; the training config's ``data.encoding`` is passed as
@@ -38,9 +40,11 @@ import torch
 from torch import Tensor, nn
 
 from flashsr.models.interpolate import VerticalInterpolation
-from flashsr.projection import from_network
+from flashsr.projection import from_network, to_network
 
 INITS = ("zero", "default")
+#: Ranges below this (the FLASH/TULIP 2 m window) are empty pixels (``residual_clamp="allow_empty"``).
+EMPTY_BELOW_M = 2.0
 
 
 def output_layer(net: nn.Module) -> nn.Module:
@@ -90,19 +94,26 @@ class Residual(nn.Module):
         init: ``"zero"`` (start as the interpolation exactly) or ``"default"``.
         gate: ``residual_gate`` (module docstring): correct only where the brackets jump by more than this;
             None corrects every pixel.
-        clamp: ``residual_clamp`` (module docstring): keep outputs within their bracketing measured values.
+        clamp: ``residual_clamp`` (module docstring): ``True`` keeps outputs within their bracketing measured
+            values, ``"allow_empty"`` also lets empty (< 2 m) outputs through.
     """
 
     learned = True
 
     def __init__(self, net: nn.Module, base: VerticalInterpolation,
-                 init: Literal["zero", "default"] = "zero", gate: float | None = None, clamp: bool = False) -> None:
+                 init: Literal["zero", "default"] = "zero", gate: float | None = None,
+                 clamp: "bool | str" = False) -> None:
         super().__init__()
         if init not in INITS:
             raise ValueError(f"unknown residual_init {init!r}; use one of {INITS}")
         if gate is not None and not gate >= 0:
             raise ValueError(f"residual_gate must be a relative jump >= 0 or None, got {gate}")
-        self.net, self.base, self.gate, self.clamp = net, base, gate, bool(clamp)
+        if clamp not in (False, True, "allow_empty"):
+            raise ValueError(f"residual_clamp must be false, true or 'allow_empty', got {clamp!r}")
+        self.net, self.base, self.gate = net, base, gate
+        self.clamp, self.clamp_empty = bool(clamp), clamp == "allow_empty"
+        #: network-space value of the 2 m window edge: outputs below it are empty pixels
+        self.empty_below = float(to_network(torch.tensor(EMPTY_BELOW_M), base.encoding))
         if hasattr(net, "prepare_residual"):
             net.prepare_residual()
         if init == "zero":
@@ -136,12 +147,13 @@ class Residual(nn.Module):
         delta = self.net.forward_head(*features).to(base.dtype)
         out = base + (delta if mask is None else delta * mask.to(base.dtype))
         if bounds is not None:
-            out = torch.minimum(torch.maximum(out, bounds[0].to(base.dtype)), bounds[1].to(base.dtype))
+            kept = torch.minimum(torch.maximum(out, bounds[0].to(base.dtype)), bounds[1].to(base.dtype))
+            out = torch.where(out < self.empty_below, out, kept) if self.clamp_empty else kept
         return out
 
 
 def wrap_residual(net: nn.Module, residual: str, *, init: str = "zero", gate: float | None = None,
-                  clamp: bool = False, encoding: str = "log") -> Residual:
+                  clamp: "bool | str" = False, encoding: str = "log") -> Residual:
     """``net`` with the registered interpolation ``residual`` (e.g. ``"bilinear_skip"``) as its base."""
     from flashsr.models.registry import create_model
 

@@ -57,12 +57,15 @@ class AugmentConfig:
 @dataclass
 class SimulateConfig:
     """Simulated data set written to ``data.root`` when that folder is missing (``flashsr simulate``): ``sequences``
-    street scenes (one drive each, so the split is by scene) of ``frames`` scans each, from the ``sensor``."""
+    street scenes (one drive each, so the split is by scene) of ``frames`` scans each, from the ``sensor``;
+    ``preset: legacy`` is the flashsr 0.1 simulator (``flashsr simulate --preset legacy``, which made the data of
+    the shipped weights), ``default`` the current one (denser scans and scenes, the KITTI ego body)."""
 
     sensor: str = "hdl64e-kitti"
     sequences: int = 10
     frames: int = 12
     seed: int = 0
+    preset: Literal["default", "legacy"] = "default"
 
     def __post_init__(self) -> None:
         _check(self.sequences >= 1, "data.simulate.sequences", "must be >= 1")

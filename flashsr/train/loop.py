@@ -114,7 +114,7 @@ def simulate_data(sim: SimulateConfig, root: Path) -> None:
     print(f"simulating {sim.sequences} sequences x {sim.frames} frames of {sim.sensor} into {root}", flush=True)
     if simulate_cli.run(parser.parse_args([
             "--sensor", sim.sensor, "--sequences", str(sim.sequences), "--frames", str(sim.frames),
-            "--seed", str(sim.seed), "--out", str(partial), "--no-labels"])):
+            "--seed", str(sim.seed), "--preset", sim.preset, "--out", str(partial), "--no-labels"])):
         raise TrainingError(f"the simulator refused to write {partial} (message above): delete that folder")
     try:
         partial.rename(root)
