@@ -1,0 +1,55 @@
+"""Points in, points out: the whole ``flashsr upsample`` path per frame for shipped models, on real KITTI scans.
+
+Per frame: read the ``.bin`` scan, keep every 4th beam (``drop_beams=4``, the 16-beam input), project, run the
+model, un-project, merge with the input points (``Upsampler.upsample``); writing the output file is left out
+(disk speed). Median over ``--rounds`` passes over the 7 scans, batch 1, ``--threads`` torch threads, glibc told
+to keep freed memory as in ``flashsr benchmark``.
+
+    .venv/bin/python benchmarks/bench_pipeline.py --models flash_small flash_tiny bilinear_skip
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from flashsr.bench import keep_freed_memory
+from flashsr.infer import Upsampler
+from flashsr.io import read_scan
+
+REAL = Path(os.environ.get("FLASHSR_REAL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data" / "real"))
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--models", nargs="+", default=["flash_small", "flash_tiny", "bilinear_skip"])
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    keep_freed_memory()
+    files = sorted((REAL / "kitti-hdl64").glob("*.bin"))
+    ups = {m: Upsampler.load(m) for m in args.models}
+    times: dict[str, list[float]] = {m: [] for m in ups}
+    for f in files[:2]:  # warm-up
+        for up in ups.values():
+            up.upsample(read_scan(f), drop_beams=4)
+    for _ in range(args.rounds):
+        for f in files:
+            for name, up in ups.items():  # interleaved, so drifts of the machine hit every model alike
+                t = time.perf_counter()
+                up.upsample(read_scan(f), drop_beams=4)
+                times[name].append(time.perf_counter() - t)
+    print(f"{len(files)} real KITTI scans x {args.rounds} rounds, {args.threads} threads, batch 1")
+    print("| model | median ms/frame | frames/s | min ms |\n|---|---|---|---|")
+    for name, t in times.items():
+        med = statistics.median(t) * 1e3
+        print(f"| {name} | {med:.1f} | {1e3 / med:.1f} | {min(t) * 1e3:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
