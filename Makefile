@@ -28,6 +28,10 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_simulate.py
 	$(PY) benchmarks/bench_models.py
 	$(PY) benchmarks/bench_train.py
+	$(PY) benchmarks/bench_sim_realism.py
+	$(PY) benchmarks/bench_pipeline.py
+	$(PY) benchmarks/bench_edge_remedies.py
+	$(PY) benchmarks/score_models.py flash_small flash_tiny
 	$(VENV)/bin/flashsr benchmark --models flash,tulip --mc-samples 20 --threads 2
 
 clean:

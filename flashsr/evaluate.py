@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from flashsr import __version__
 from flashsr.data import find_scans, load_range_image
-from flashsr.infer import Upsampler
+from flashsr.infer import Upsampler, is_learned
 from flashsr.io import write_text_atomic
 from flashsr.models.interpolate import BASELINES
 from flashsr.metrics import DEFAULT_BINS, PROTOCOLS, RANGE_WINDOW, aggregate, check_bins, evaluate_frame, metric_name
@@ -58,7 +58,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="tulip: SPEC 4 as published (empty pixels at the origin); valid: empty pixels dropped")
     p.add_argument("--mc-samples", type=int, default=0, metavar="N",
                    help="MC-dropout passes (0: off): the mean in metres, with LiDAR-SR's filter (mc_filter: pixels "
-                        "with std > 0.03 x mean emptied); needs a model with dropout")
+                        "with std > 0.03 x mean emptied); needs --model with dropout; learned --compare models "
+                        "get it too, parameter-free baselines are scored as they are")
     p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N scans (sorted)")
     p.add_argument("--voxel-size", type=float, default=0.1, help="voxel edge for IoU/P/R/F1, metres")
     p.add_argument("--bins", nargs="+", type=_bin, default=list(DEFAULT_BINS.items()), metavar="NAME:LO:HI",
@@ -220,14 +221,17 @@ def score(upsamplers: dict[str, Upsampler], files: list[Path], root: Path, senso
           surface: dict[str, SurfaceStats] | None = None) -> list[tuple[str, str, str, dict[str, float]]]:
     """``(model, protocol, frame path relative to root, metrics)`` for every frame, model and protocol.
 
-    With ``surface`` (``{model: SurfaceStats}``, filled in here), each model's raw prediction is also pooled by
+    ``mc_samples`` applies to the first model and every learned one (baselines are deterministic). With
+    ``surface`` (``{model: SurfaceStats}``, filled in here), each model's raw prediction is also pooled by
     surface class (:mod:`flashsr.surface`; once per frame, whatever the protocols)."""
     scores = []
     for path in tqdm(files, desc="evaluate", unit="frame"):
         gt = torch.from_numpy(load_range_image(path, sensor)).to(device)
         classes = {}  # (factor, offset) -> surface classes of this frame, shared by models that keep the same rows
-        for name, upsampler in upsamplers.items():
-            pred, _ = predict(upsampler, gt, mc_samples)
+        for i, (name, upsampler) in enumerate(upsamplers.items()):
+            # MC dropout for the first model and every learned one; parameter-free baselines are deterministic
+            mc = mc_samples if i == 0 or is_learned(upsampler.model) else 0
+            pred, _ = predict(upsampler, gt, mc)
             for protocol in protocols:
                 try:
                     metrics = evaluate_frame(pred, gt, sensor, protocol, upsampler.factor, voxel_size=voxel_size,

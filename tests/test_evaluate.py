@@ -124,7 +124,9 @@ def test_checkpoint_branch_matches_registry(compared, two_scans, tmp_path):
     out = tmp_path / "out"
     assert main(["evaluate", "--model", str(ckpt), "--data", str(two_scans), "--protocol", "tulip",
                  "--out", str(out)]) == 0
-    got = {r["frame"]: r for r in read_rows(out)}
+    rows = read_rows(out)
+    assert {r["model"] for r in rows} == {str(ckpt), "bilinear_skip"}  # the strongest baseline by default
+    got = {r["frame"]: r for r in rows if r["model"] == str(ckpt)}
     ref = {r["frame"]: r for r in read_rows(compared) if r["model"] == "bicubic" and r["protocol"] == "tulip"}
     assert got.keys() == ref.keys()
     for frame, row in got.items():
