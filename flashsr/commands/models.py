@@ -24,8 +24,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"\nshipped weights (Upsampler.load(NAME), create_model(NAME, pretrained=True), --model NAME); "
           f"default: {default_model()}")
     for name, entry in shipped.items():
-        print(f"\n{name}: {entry['file']}\n  trained on: {entry['trained_on']}\n  command:    {entry['command']}"
-              f"\n  cost:       {entry['cost']}")
+        print(f"\n{name}: {entry['file']}\n  trained on: {entry['trained_on']}")
+        if "recipe" in entry:
+            print(f"  recipe:     {entry['recipe']}")
+        print(f"  command:    {entry['command']}\n  cost:       {entry['cost']}")
         for data, scores in entry.get("scores", {}).items():
             cells = ", ".join(f"{m.upper()} {scores[m]:.3f}" for m in _METRICS if m in scores)
             print(f"  {data}: {cells}")
