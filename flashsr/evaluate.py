@@ -29,7 +29,8 @@ from tqdm import tqdm
 
 from flashsr import __version__
 from flashsr.data import find_scans, load_range_image
-from flashsr.infer import Upsampler, is_learned
+from flashsr.infer import Upsampler
+from flashsr.models import is_learned
 from flashsr.io import write_text_atomic
 from flashsr.models.interpolate import BASELINES
 from flashsr.metrics import DEFAULT_BINS, PROTOCOLS, RANGE_WINDOW, aggregate, check_bins, evaluate_frame, metric_name
@@ -86,11 +87,8 @@ def load_upsamplers(models: list[str], device: str, sensor: "Sensor | str | None
     given); ``ValueError`` when the checkpoints were trained for different sensors and none is given.
     ``edge_filter``: :class:`Upsampler`'s floating-point remedy, for every model."""
     upsamplers = {m: Upsampler.load(m, device=device, sensor=sensor) for m in models}
-    if edge_filter is not None:
-        if not edge_filter > 0:
-            raise ValueError(f"--edge-filter must be > 0, got {edge_filter}")
-        for u in upsamplers.values():
-            u.edge_filter = edge_filter
+    for u in upsamplers.values():
+        u.edge_filter = edge_filter
     sensors = {u.sensor for u in upsamplers.values()}
     if len(sensors) > 1:
         raise ValueError(f"the models use different sensors ({', '.join(s.name for s in sensors)}); pass --sensor")

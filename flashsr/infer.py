@@ -30,7 +30,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from flashsr.models import create_model, list_models
+from flashsr.models import create_model, is_learned, list_models
+from flashsr.models.interpolate import BASELINES
 from flashsr.models.mc_dropout import mc_filter, mc_predict
 from flashsr.models.pretrained import shipped_models, weights_path
 from flashsr.projection import (check_encoding, clip_range, from_network, point_rows, project, to_network,
@@ -53,11 +54,6 @@ class CheckpointError(ValueError):
 
 def _reason(e: BaseException) -> str:
     return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-
-
-def is_learned(model: nn.Module) -> bool:
-    """Whether ``model`` has trainable weights (interpolation baselines have none)."""
-    return bool(getattr(model, "learned", True)) and any(True for _ in model.parameters())
 
 
 def model_upscale(model: nn.Module, default: int = 4) -> int:
@@ -114,11 +110,20 @@ class Upsampler:
         self.offset, self.amp = offset, amp
         self.valid_range, self.input_window = valid_range, input_window
         self.encoding = check_encoding(encoding)
-        if edge_filter is not None and not edge_filter > 0:
-            raise ValueError(f"edge_filter must be a positive relative jump (e.g. 0.5), got {edge_filter}")
         self.edge_filter = edge_filter
         if not 0 <= offset < self.factor:
             raise ValueError(f"need 0 <= offset < factor, got offset={offset}, factor={self.factor}")
+
+    @property
+    def edge_filter(self) -> float | None:
+        """The edge remedy's relative-jump threshold (None: off); checked whenever it is set."""
+        return self._edge_filter
+
+    @edge_filter.setter
+    def edge_filter(self, value: float | None) -> None:
+        if value is not None and not value > 0:
+            raise ValueError(f"edge_filter must be a positive relative jump (e.g. 0.5), got {value}")
+        self._edge_filter = value
 
     # --- construction ------------------------------------------------------------------------------------------
 
@@ -188,14 +193,13 @@ class Upsampler:
         name = str(spec)
         if name in shipped_models():
             return cls.from_checkpoint(weights_path(name), device=device, amp=amp, sensor=sensor)
-        if name in list_models():
-            if is_learned(create_model(name)):
-                raise ValueError(f"{name!r} has no shipped weights (shipped: {', '.join(sorted(shipped_models()))}"
-                                 f"); give a checkpoint file from flashsr train")
+        if name in BASELINES:
             return cls.from_name(name, device=device, amp=amp, sensor=sensor or DEFAULT_SENSOR)
+        if name in list_models():
+            raise ValueError(f"{name!r} has no shipped weights (shipped: {', '.join(sorted(shipped_models()))}); "
+                             f"give a checkpoint file from flashsr train")
         raise FileNotFoundError(f"{spec}: neither a checkpoint file nor a model name (shipped: "
-                                f"{', '.join(sorted(shipped_models()))}; baselines: "
-                                f"{', '.join(n for n in list_models() if not is_learned(create_model(n)))})")
+                                f"{', '.join(sorted(shipped_models()))}; baselines: {', '.join(BASELINES)})")
 
     # --- range images ------------------------------------------------------------------------------------------
 

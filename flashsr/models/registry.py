@@ -15,6 +15,11 @@ from torch import nn
 _REGISTRY: dict[str, Callable[..., nn.Module]] = {}
 
 
+def is_learned(model: nn.Module) -> bool:
+    """Whether ``model`` has trainable weights (interpolation baselines have none)."""
+    return bool(getattr(model, "learned", True)) and any(True for _ in model.parameters())
+
+
 def register_model(fn: Callable[..., nn.Module]) -> Callable[..., nn.Module]:
     """Decorator: register ``fn`` under its ``__name__``."""
     name = fn.__name__

@@ -39,7 +39,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from flashsr.models.interpolate import VerticalInterpolation
+from flashsr.models.interpolate import BASELINES, VerticalInterpolation
 from flashsr.projection import from_network, to_network
 
 INITS = ("zero", "default")
@@ -55,6 +55,15 @@ def output_layer(net: nn.Module) -> nn.Module:
     return layers[-1]
 
 
+def _rows(measured: Tensor, gaps: Tensor, above: Tensor, upscale: int) -> Tensor:
+    """Per output row of a ``(B, C, h, W)`` input: ``measured`` on the measured rows, the value of their gap
+    (``gaps``, ``(B, C, h-1, W)``) on the rows between two measured rows, ``above`` (``(B, C, 1, W)``) on the rows
+    after the last measured one -> ``(B, C, upscale*h, W)``."""
+    B, C, h, W = measured.shape
+    rows = torch.cat([gaps, above], dim=2).unsqueeze(3).expand(B, C, h, upscale - 1, W)
+    return torch.cat([measured.unsqueeze(3), rows], dim=3).reshape(B, C, h * upscale, W)
+
+
 def correction_mask(x_m: Tensor, upscale: int, jump: float) -> Tensor:
     """Where the network may correct: ``(B, C, h, W)`` measured ranges in metres -> ``(B, C, upscale*h, W)``
     bool, True on predicted rows whose bracketing measured rows jump by more than ``jump`` (relative) or have an
@@ -62,10 +71,8 @@ def correction_mask(x_m: Tensor, upscale: int, jump: float) -> Tensor:
     a, b = x_m[:, :, :-1], x_m[:, :, 1:]
     rel = (a - b).abs() / torch.minimum(a, b).clamp(min=1e-6)
     learn = (a <= 0) | (b <= 0) | (rel > jump)  # (B, C, h-1, W): one per gap
-    learn = torch.cat([learn, torch.ones_like(learn[:, :, :1])], dim=2)  # no bracket above the last row
-    B, C, h, W = learn.shape
-    rows = learn.unsqueeze(3).expand(B, C, h, upscale - 1, W)
-    return torch.cat([torch.zeros_like(learn).unsqueeze(3), rows], dim=3).reshape(B, C, h * upscale, W)
+    # measured rows: never; above the last measured row (no bracket): always
+    return _rows(torch.zeros_like(x_m, dtype=torch.bool), learn, torch.ones_like(learn[:, :, :1]), upscale)
 
 
 def bracket_bounds(x: Tensor, upscale: int) -> tuple[Tensor, Tensor]:
@@ -77,12 +84,7 @@ def bracket_bounds(x: Tensor, upscale: int) -> tuple[Tensor, Tensor]:
     inf = torch.full_like(a, float("inf"))
     lo = torch.where(both, torch.minimum(a, b), -inf)
     hi = torch.where(both, torch.maximum(a, b), inf)
-    B, C, h, W = x.shape
-    out = []
-    for bound, edge in ((lo, -inf[:, :, :1]), (hi, inf[:, :, :1])):
-        rows = torch.cat([bound, edge], dim=2).unsqueeze(3).expand(B, C, h, upscale - 1, W)
-        out.append(torch.cat([x.unsqueeze(3), rows], dim=3).reshape(B, C, h * upscale, W))
-    return out[0], out[1]
+    return _rows(x, lo, -inf[:, :, :1], upscale), _rows(x, hi, inf[:, :, :1], upscale)
 
 
 class Residual(nn.Module):
@@ -155,12 +157,11 @@ class Residual(nn.Module):
 def wrap_residual(net: nn.Module, residual: str, *, init: str = "zero", gate: float | None = None,
                   clamp: "bool | str" = False, encoding: str = "log") -> Residual:
     """``net`` with the registered interpolation ``residual`` (e.g. ``"bilinear_skip"``) as its base."""
-    from flashsr.models.registry import create_model
+    from flashsr.models.registry import create_model, is_learned
 
-    if not getattr(net, "learned", True) or not any(True for _ in net.parameters()):
+    if not is_learned(net):
         raise ValueError("residual= applies to learned models only")
-    if not isinstance(create_model(residual), VerticalInterpolation):
-        raise ValueError(f"residual={residual!r} is not an interpolation baseline (nearest, bilinear, bicubic, "
-                         f"bilinear_skip)")
+    if residual not in BASELINES:
+        raise ValueError(f"residual={residual!r} is not an interpolation baseline ({', '.join(BASELINES)})")
     upscale = getattr(net, "upscale", None) or net.config.upscale
     return Residual(net, create_model(residual, encoding=encoding, upscale=int(upscale)), init, gate, clamp)

@@ -140,3 +140,11 @@ def test_bicubic_skip_falls_back_to_linear_skip_near_holes():
     assert torch.equal(cubic[:, :, 9:12, :6], linear[:, :, 9:12, :6])
     assert torch.equal(cubic[:, :, 9:12, 6:], plain[:, :, 9:12, 6:])
     assert (cubic >= 0).all()
+
+
+def test_baselines_are_exactly_the_parameter_free_models():
+    """Upsampler.load and residual= decide by name (BASELINES) instead of building every model."""
+    from flashsr.models import is_learned, list_models
+    from flashsr.models.interpolate import BASELINES
+
+    assert set(BASELINES) == {n for n in list_models() if not is_learned(create_model(n))}
