@@ -11,15 +11,14 @@ threshold). Which of them are on by default is decided by this table (``benchmar
 from __future__ import annotations
 
 import argparse
-import os
-from pathlib import Path
 
+from flashsr.data import real_data_root
 from flashsr.evaluate import score
 from flashsr.infer import Upsampler
 from flashsr.metrics import DEFAULT_BINS, aggregate
 from flashsr.sensors import get_sensor
 
-REAL = Path(os.environ.get("FLASHSR_REAL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data" / "real"))
+REAL = real_data_root()
 #: (row name, residual_gate, residual_clamp, edge_filter); None in a column keeps the checkpoint's setting.
 VARIANTS = [("as shipped", None, None, None), ("no clamp", None, False, None), ("no gate", 0, None, None),
             ("no gate, no clamp", 0, False, None), ("clamp allow_empty", None, "allow_empty", None),

@@ -10,18 +10,17 @@ to keep freed memory as in ``flashsr benchmark``.
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
-from pathlib import Path
 
 import torch
 
 from flashsr.bench import keep_freed_memory
+from flashsr.data import real_data_root
 from flashsr.infer import Upsampler
 from flashsr.io import read_scan
 
-REAL = Path(os.environ.get("FLASHSR_REAL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data" / "real"))
+REAL = real_data_root()
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import sys
 import time
@@ -28,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
+from flashsr.data import real_data_root
 from flashsr.simulate import Simulator, generate_scene, realism
 from flashsr.simulate.cli import _configs
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 def parse_variant(text: str) -> tuple[str, str, list[str]]:
@@ -83,8 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--real", default=None, help="folder with the real KITTI .bin scans")
     p.add_argument("--json", default=None, help="also write every per-scan value here")
     args = p.parse_args(argv)
-    root = Path(args.real) if args.real else Path(os.environ.get("FLASHSR_REAL_DATA",
-                                                                  REPO.parent / "shared" / "data" / "real"))
+    root = Path(args.real) if args.real else real_data_root()
     files = sorted((root / "kitti-hdl64").glob("*.bin")) if not args.real else sorted(root.glob("*.bin"))
     if not files:
         print(f"no real KITTI scans found under {root}", file=sys.stderr)

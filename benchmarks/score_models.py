@@ -18,10 +18,11 @@ import tempfile
 from pathlib import Path
 
 from flashsr.cli import main as flashsr
+from flashsr.data import real_data_root
 from flashsr.models.interpolate import BASELINES
 from flashsr.models.pretrained import CATALOGUE
 
-REAL = Path(os.environ.get("FLASHSR_REAL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data" / "real"))
+REAL = real_data_root()
 SIM_TEST = dict(sensor="hdl64e-kitti", frames=16, seed=2026)  # a seed no training set uses
 HEAD = ("mae", "cd", "iou", "f1", "precision", "recall")
 

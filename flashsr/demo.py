@@ -12,13 +12,11 @@ only chains them.
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
-from flashsr.data.layouts import find_scans
+from flashsr.data.layouts import find_scans, real_data_root
 from flashsr.models.interpolate import BASELINES
 from flashsr.models.pretrained import default_model
-REAL_DEFAULT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -65,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         _step("draw a comparison figure", ["figure", str(first), "--model", model, BASELINES[0], "--out",
                                             str(figure), "--overwrite"])
-    real = Path(os.environ.get("FLASHSR_REAL_DATA", REAL_DEFAULT)) / "kitti-hdl64"
+    real = real_data_root() / "kitti-hdl64"
     if real.is_dir():
         _step("evaluate on real KITTI scans", ["evaluate", "--model", models[0], "--compare", *models[1:],
                                                "--data", str(real), "--out", str(out / "eval_kitti")])

@@ -15,13 +15,10 @@ import numpy as np
 import pytest
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
+from flashsr.data import real_data_root
+
 
 pytest_plugins = ("pytester",)  # tests/test_ci_skips.py runs pytest on small test files with this conftest
-
-
-def real_data_root() -> Path:
-    return Path(os.environ.get("FLASHSR_REAL_DATA", REPO.parent / "shared" / "data" / "real"))
 
 
 @pytest.fixture(scope="session")

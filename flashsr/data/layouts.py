@@ -8,9 +8,18 @@ Recognised layouts (anything else is a plain folder, grouped by parent directory
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from flashsr.io import is_scan_file
+
+
+
+def real_data_root() -> Path:
+    """The folder of the real scans (``kitti-hdl64/``, ``ouster-os1-64/``, ...): ``$FLASHSR_REAL_DATA``, else
+    ``shared/data/real`` beside the repository (the project's checkout layout). The one setting that tests,
+    benchmarks and the demo read."""
+    return Path(os.environ.get("FLASHSR_REAL_DATA", Path(__file__).resolve().parents[3] / "shared" / "data" / "real"))
 
 
 def find_scans(root: "str | Path") -> list[Path]:
