@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH)"
-	$(PY) -m pip install -q -e ".[export,viz,fast,test]"
+	$(PY) -m pip install -q -e ".[export,viz,fast,sensors,test]"
 	touch $(STAMP)
 
 venv: $(STAMP)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 
 from flashsr.data import real_data_root
-from flashsr.evaluate import score
+from flashsr.evaluate import scan_frames, score
 from flashsr.infer import Upsampler
 from flashsr.metrics import DEFAULT_BINS, aggregate
 from flashsr.sensors import get_sensor
@@ -45,8 +45,9 @@ def main(argv: list[str] | None = None) -> None:
         ups[name].edge_filter = ef
     files = sorted((REAL / "kitti-hdl64").glob("*.bin"))
     surf: dict = {}
-    scores = score(ups, files, files[0].parent, get_sensor("kitti-tulip"), ("tulip",), device="cpu", mc_samples=0,
-                   voxel_size=0.1, bins=DEFAULT_BINS, surface=surf)
+    sensor = get_sensor("kitti-tulip")
+    scores = score(ups, scan_frames(files, files[0].parent, sensor), sensor, ("tulip",), device="cpu",
+                   mc_samples=0, voxel_size=0.1, bins=DEFAULT_BINS, surface=surf)
     print(f"{args.model} on {len(files)} real KITTI scans, tulip protocol\n"
           "| variant | MAE | CD | IoU | F1 | precision | recall | smooth median | mid mean | edge mean |\n"
           "|---|---|---|---|---|---|---|---|---|---|")

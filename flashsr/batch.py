@@ -4,9 +4,12 @@ Safety rules (checked by :func:`plan_outputs` before anything is written):
 
 - an output never replaces an input (same path, hard link or symlink: compared by device and inode);
 - two inputs never map to the same output;
-- existing outputs are refused unless ``overwrite`` (and even then never an input);
 - scans found inside ``outdir`` while walking an input folder that contains it are skipped (outputs of an earlier
   run); an ``outdir`` equal to an input folder is walked normally, so the rules above refuse it.
+
+Resume: outputs are written atomically (complete or absent), so an existing output is a finished one;
+:func:`upsample_files` skips it unless ``overwrite`` (which redoes it, never over an input). An interrupted run,
+rerun, does only what is left.
 
 Folders are walked with :func:`flashsr.data.layouts.find_scans` (KITTI raw/odometry layouts included) and their
 relative structure is mirrored under ``outdir``; a file given directly goes to ``outdir/<name>``.
@@ -23,6 +26,8 @@ from typing import Callable, Sequence
 from flashsr.data.layouts import find_scans
 from flashsr.infer import Upsampler
 from flashsr.io import ScanFileError, output_name, read_scan, write_scan
+from flashsr.projection import check_sensor_fit
+from flashsr.sensors import get_sensor
 
 Pair = tuple[Path, Path]
 
@@ -35,13 +40,11 @@ def _inode(path: Path) -> tuple[int, int] | None:
     return st.st_dev, st.st_ino
 
 
-def plan_outputs(inputs: Sequence["str | Path"], outdir: "str | Path", suffix: str, *,
-                 overwrite: bool = False) -> list[Pair]:
+def plan_outputs(inputs: Sequence["str | Path"], outdir: "str | Path", suffix: str) -> list[Pair]:
     """``(input, output)`` pairs for scan files and folders ``inputs``, outputs ``outdir/...<suffix>``.
 
-    Raises ``FileNotFoundError`` for a missing input or no scans at all, ``ValueError`` for an output that would
-    replace an input or collide with another output, and ``FileExistsError`` for existing outputs without
-    ``overwrite``.
+    Raises ``FileNotFoundError`` for a missing input or no scans at all, and ``ValueError`` for an output that
+    would replace an input or collide with another output.
     """
     outdir = Path(outdir)
     out_root = outdir.resolve()
@@ -65,30 +68,35 @@ def plan_outputs(inputs: Sequence["str | Path"], outdir: "str | Path", suffix: s
     dup = [t for t, n in Counter(dst.resolve() for _, dst in pairs).items() if n > 1]
     if dup:
         raise ValueError(f"{dup[0]}: several inputs would write this output ({len(dup)} such outputs)")
-    existing = [dst for _, dst in pairs if dst.exists()]
-    if existing and not overwrite:
-        raise FileExistsError(f"{existing[0]}: exists ({len(existing)} outputs exist); pass --overwrite to replace")
     return pairs
 
 
 @dataclass
 class BatchReport:
-    """Outcome of :func:`upsample_files`: outputs written and ``(input, reason)`` for files that failed."""
+    """Outcome of :func:`upsample_files`: outputs written, finished outputs of an earlier run kept, and
+    ``(input, reason)`` for files that failed."""
 
     written: list[Path] = field(default_factory=list)
+    skipped: list[Path] = field(default_factory=list)
     failed: list[tuple[Path, str]] = field(default_factory=list)
 
 
 def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 4, columns: int | None = None,
                    overwrite: bool = False, on_message: Callable[[str], None] = print,
                    on_progress: Callable[[int], None] | None = None, **upsample_kwargs) -> BatchReport:
-    """Read, up-sample (``batch`` frames per forward) and write every pair.
+    """Read, up-sample (``batch`` frames per forward) and write every pair whose output does not exist yet
+    (every pair with ``overwrite``).
 
-    Unreadable or unwritable files are skipped, recorded in the report and announced with ``on_message("skipped
-    ...")``; reader warnings (e.g. NaN points dropped) go to ``on_message`` too. ``upsample_kwargs`` go to
-    :meth:`Upsampler.upsample_batch` (``sensor``, ``drop_beams``, ``mc_samples``, ``with_std``, ...).
+    Unreadable or unwritable files, and scans whose points do not fit the sensor (another sensor's scan,
+    :func:`flashsr.projection.check_sensor_fit`: the high-res sensor with ``drop_beams``, else its low-res rows),
+    are skipped, recorded in the report and announced with ``on_message("skipped ...")``; reader warnings (e.g.
+    NaN points dropped) go to ``on_message`` too. ``upsample_kwargs`` go to :meth:`Upsampler.upsample_batch`
+    (``sensor``, ``drop_beams``, ``mc_samples``, ``with_std``, ...).
     """
-    report = BatchReport()
+    report = BatchReport(skipped=[dst for _, dst in pairs if not overwrite and dst.exists()])
+    pairs = [(src, dst) for src, dst in pairs if overwrite or not dst.exists()]
+    sensor = get_sensor(upsample_kwargs.get("sensor") or upsampler.sensor)
+    fit = sensor if upsample_kwargs.get("drop_beams") else sensor.low_res(upsampler.factor, upsampler.offset)
 
     def fail(path: Path, reason: str) -> None:
         report.failed.append((path, reason))
@@ -100,7 +108,9 @@ def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 
             try:
                 with warnings.catch_warnings(record=True) as caught:
                     warnings.simplefilter("always")
-                    frames.append(read_scan(src, columns=columns))
+                    points = read_scan(src, columns=columns)
+                check_sensor_fit(points, fit, src)
+                frames.append(points)
                 chunk.append((src, dst))
             except (ScanFileError, OSError) as e:
                 fail(src, str(e))

@@ -3,7 +3,10 @@
 Method:
 
 - Every (model, mode) pair is a *row*; modes: ``eager`` (PyTorch), ``compile`` (``torch.compile``), ``onnx``
-  (onnxruntime on the exported model, :mod:`flashsr.export`), ``bf16`` (eager under bfloat16 autocast). With
+  (onnxruntime on the exported model, :mod:`flashsr.export`), ``graphs`` (CUDA only: ``torch.compile`` with
+  ``mode="reduce-overhead"``, which replays CUDA graphs of the fixed input shape), ``bf16`` (eager under bfloat16
+  autocast), ``int8``
+  (the ``nn.Linear`` layers dynamically quantised to int8, :func:`quantize_linear`; the rest float32). With
   ``mc_samples > 0`` every learned model also gets a row ``<model>+MC(N)``: eager
   :func:`~flashsr.models.mc_dropout.mc_predict` with ``N`` passes, ``mc_batch`` per forward, on a copy of the
   model built with ``dropout=mc_dropout`` (0.1 by default; the official configs have no active dropout and MC
@@ -23,6 +26,10 @@ Method:
 - Reported per row: latency per call (median, p90), time per frame (median / batch), FPS (1 / median latency:
   calls per second, i.e. frames/s of a stream processed one frame per call at batch 1) and throughput (batch /
   median latency, frames/s at this batch), peak memory (MB), parameters.
+- Efficiency: the FLOPs of one call (:mod:`flashsr.flops`; counted on the eager call of the row, MC rows
+  included, since compiled, onnxruntime and quantised kernels do the same products), the achieved GFLOP/s
+  (FLOPs / median latency) and its fraction of this machine's peak, measured in the same run on a large matrix
+  product of the row's dtype (float32 for eager/compile/onnx, bfloat16 for bf16, int8 for int8).
 """
 from __future__ import annotations
 
@@ -31,7 +38,6 @@ import ctypes
 import json
 import platform
 import resource
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -40,12 +46,15 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from flashsr.errors import UsageError, WorkError
 from flashsr.export import example_input, ort_session, to_onnx
+from flashsr.flops import count_flops, matmul_peak_gflops
 from flashsr.io import write_text_atomic
 from flashsr.models import create_model, list_models
 from flashsr.models.mc_dropout import mc_predict
 
-MODES = ("eager", "compile", "onnx", "bf16")
+MODES = ("eager", "compile", "graphs", "onnx", "bf16", "int8")
+PEAK_DTYPE = {"bf16": torch.bfloat16, "int8": torch.int8}  # other modes: float32
 
 
 @dataclass
@@ -59,6 +68,7 @@ class Row:
     params: int = 0
     times: list[float] = field(default_factory=list)
     peak_mb: float | None = None
+    gflop: float | None = None
     error: str | None = None
     call: Callable[[], Any] | None = field(default=None, repr=False)
 
@@ -69,6 +79,8 @@ class Row:
             med, p90 = float(np.median(self.times)), float(np.percentile(self.times, 90))
             out.update(latency_median_s=med, latency_p90_s=p90, time_per_frame_s=med / self.batch,
                        fps=1.0 / med, throughput_fps=self.batch / med, repeats=len(self.times))
+            if self.gflop is not None:
+                out["gflops"] = self.gflop / med
         return out
 
 
@@ -177,17 +189,39 @@ def make_call(model: torch.nn.Module, mode: str, x: torch.Tensor, threads: int |
     if mode == "compile":
         compiled = torch.compile(model)
         return lambda: compiled(x)
+    if mode == "graphs":
+        if x.device.type != "cuda":
+            raise ValueError("graphs mode (CUDA graphs for the fixed input shape) needs a CUDA device")
+        graphed = torch.compile(model, mode="reduce-overhead")
+        return lambda: graphed(x)
     if mode == "bf16":
         def call() -> torch.Tensor:
             with torch.autocast(x.device.type, dtype=torch.bfloat16):
                 return model(x)
         return call
+    if mode == "int8":
+        if x.device.type != "cpu":
+            raise ValueError("int8 mode (dynamic quantisation) runs on the CPU only")
+        quantised = quantize_linear(model)
+        return lambda: quantised(x)
     if mode == "onnx":
         data = to_onnx(model, x.shape[-2], x.shape[-1], trace_batch=x.shape[0])
         session = ort_session(data, threads=threads, device=x.device.type)
         feed = {"input": x.cpu().numpy()}
         return lambda: session.run(None, feed)
     raise ValueError(f"unknown mode {mode!r}; choose from {MODES}")
+
+
+def quantize_linear(model: torch.nn.Module) -> torch.nn.Module:
+    """A copy of ``model`` with every ``nn.Linear`` dynamically quantised to int8 (weights per tensor, activations
+    per call; fbgemm/onednn kernels on CPU); convolutions, norms, attention products and the FFT stay float32."""
+    import copy
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # torch.ao's eager quantisation warns that it moves to torchao
+        return torch.ao.quantization.quantize_dynamic(copy.deepcopy(model).cpu(), {torch.nn.Linear},
+                                                      dtype=torch.qint8)
 
 
 def model_recipe(spec: str) -> tuple[str, dict[str, Any]]:
@@ -210,11 +244,12 @@ def build_rows(models: list[str], modes: list[str], x: torch.Tensor, *, mc_sampl
     rows = []
     Built = tuple[torch.nn.Module, Callable[[], Any]]
 
-    def add(label: str, name: str, mode: str, build: Callable[[], Built]) -> None:
+    def add(label: str, name: str, mode: str, build: Callable[[], Built], gflop: float | None = None) -> None:
         row = Row(label, name, mode, x.shape[0])
         try:
             model, row.call = build()
             row.params = sum(p.numel() for p in model.parameters())
+            row.gflop = gflop if gflop is not None else count_flops(row.call) / 1e9
         except Exception as e:  # noqa: BLE001 - a failing mode is reported, the others still run
             row.error = f"{type(e).__name__}: {e}"
         rows.append(row)
@@ -227,8 +262,9 @@ def build_rows(models: list[str], modes: list[str], x: torch.Tensor, *, mc_sampl
     for name in models:
         arch, kwargs = model_recipe(name)
         model = create_model(arch, **kwargs).eval().to(x.device)
+        gflop = count_flops(lambda: model(x)) / 1e9
         for mode in modes:
-            add(name, name, mode, lambda mode=mode: (model, make_call(model, mode, x, threads)))
+            add(name, name, mode, lambda mode=mode: (model, make_call(model, mode, x, threads)), gflop)
         if mc_samples and getattr(model, "learned", True):
             add(f"{name}+MC({mc_samples})", name, "eager", lambda: mc_row(name))
     return rows
@@ -296,16 +332,21 @@ def format_report(stats: list[dict[str, Any]], modes: list[str], machine: dict[s
               for label in labels]
     lines += [f"{name} = {value:.2f}" for name, value in ratios(stats).items()]
     lines.append("")
+    peaks = ", ".join(f"{d} {v:,.0f}" for d, v in machine.get("peak_gflops", {}).items())
+    lines.append(f"matrix-product peak here, GFLOP/s: {peaks or 'not measured'}")
     lines.append(f"{'Method':<{width}} | {'mode':<7} | {'median ms':>9} | {'p90 ms':>8} | {'FPS':>7} | "
-                 f"{'frames/s':>8} | {'peak MB':>8} | params")
+                 f"{'frames/s':>8} | {'peak MB':>8} | {'GFLOP':>7} | {'GFLOP/s':>7} | {'of peak':>7} | params")
     for s in stats:
         if "time_per_frame_s" not in s:
             lines.append(f"{s['label']:<{width}} | {s['mode']:<7} | error: {s.get('error') or 'no timed run'}")
             continue
         peak = f"{s['peak_mb']:.1f}" if s["peak_mb"] is not None else "-"
+        gflop = f"{s['gflop']:.2f}" if s.get("gflop") is not None else "-"
+        rate = f"{s['gflops']:.1f}" if "gflops" in s else "-"
+        frac = f"{100 * s['peak_fraction']:.1f}%" if "peak_fraction" in s else "-"
         lines.append(f"{s['label']:<{width}} | {s['mode']:<7} | {1000 * s['latency_median_s']:>9.2f} | "
                      f"{1000 * s['latency_p90_s']:>8.2f} | {s['fps']:>7.1f} | {s['throughput_fps']:>8.1f} | "
-                     f"{peak:>8} | {s['params']:,}")
+                     f"{peak:>8} | {gflop:>7} | {rate:>7} | {frac:>7} | {s['params']:,}")
     return "\n".join(lines)
 
 
@@ -340,15 +381,18 @@ def _check_counts(*, threads: int | None, mc_dropout: float, **counts: int) -> N
 
 def benchmark(models: list[str], modes: list[str], *, device: str = "cpu", batch: int = 1, height: int = 16,
               width: int = 1024, repeats: int = 20, warmup: int = 2, mc_samples: int = 20, mc_batch: int = 8,
-              mc_dropout: float = 0.1, threads: int | None = None, malloc: str = "keep") -> dict[str, Any]:
+              mc_dropout: float = 0.1, threads: int | None = None, malloc: str = "keep",
+              peak_size: int = 4096) -> dict[str, Any]:
     """Run the benchmark; returns ``{"machine", "config", "results", "ratios"}`` (what ``--json`` writes).
+
+    ``peak_size``: side of the square matrix product that measures the machine's peak (``machine["peak_gflops"]``).
 
     ``malloc="keep"`` applies :func:`keep_freed_memory` on CPU first (recorded in ``config["malloc"]``).
     """
     if malloc not in ("keep", "default"):
         raise ValueError(f"malloc must be 'keep' or 'default', got {malloc!r}")
     _check_counts(batch=batch, height=height, width=width, repeats=repeats, warmup=warmup, mc_samples=mc_samples,
-                  mc_batch=mc_batch, threads=threads, mc_dropout=mc_dropout)
+                  mc_batch=mc_batch, threads=threads, mc_dropout=mc_dropout, peak_size=peak_size)
     dev = parse_device(device)
     if malloc == "keep" and (device != "cpu" or not keep_freed_memory()):
         malloc = "default"
@@ -362,8 +406,28 @@ def benchmark(models: list[str], modes: list[str], *, device: str = "cpu", batch
     rows = build_rows(models, modes, x, mc_samples=mc_samples, mc_batch=mc_batch, mc_dropout=mc_dropout,
                       threads=threads)
     run_rows(rows, dev, repeats=repeats, warmup=warmup)
+    machine = machine_info(dev)
+    machine["peak_gflops"] = measure_peaks(modes, dev, peak_size)
     stats = [row.stats() for row in rows]
-    return {"machine": machine_info(dev), "config": config, "results": stats, "ratios": ratios(stats)}
+    for s in stats:
+        peak = machine["peak_gflops"].get(peak_dtype_name(s["mode"]))
+        if "gflops" in s and peak:
+            s["peak_fraction"] = s["gflops"] / peak
+    return {"machine": machine, "config": config, "results": stats, "ratios": ratios(stats)}
+
+
+def peak_dtype_name(mode: str) -> str:
+    """The dtype whose matrix-product peak a row of ``mode`` is measured against (``"float32"``, ...)."""
+    return str(PEAK_DTYPE.get(mode, torch.float32)).removeprefix("torch.")
+
+
+def measure_peaks(modes: list[str], device: torch.device, size: int) -> dict[str, float]:
+    """GFLOP/s of a ``size``-square matrix product in each dtype the ``modes`` use (int8 on CPU only)."""
+    dtypes = {PEAK_DTYPE.get(m, torch.float32) for m in modes}
+    if device.type != "cpu":
+        dtypes.discard(torch.int8)
+    return {str(d).removeprefix("torch."): matmul_peak_gflops(d, n=size, device=device)
+            for d in sorted(dtypes, key=str)}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -382,19 +446,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch and onnxruntime intra-op threads")
     p.add_argument("--malloc", choices=["keep", "default"], default="keep",
                    help="CPU: keep freed heap memory (glibc mallopt; see keep_freed_memory) or leave glibc's default")
+    p.add_argument("--peak-size", type=int, default=4096, metavar="N",
+                   help="side of the square matrix product that measures this machine's peak GFLOP/s")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
+    from flashsr.commands._errors import check_out_file
+
     modes = [m for m in args.modes.split(",") if m]
+    if args.json:
+        check_out_file("--json", Path(args.json))
     try:
         result = benchmark([m for m in args.models.split(",") if m], modes, device=args.device,
                            batch=args.batch, height=args.height, width=args.width, repeats=args.repeats,
                            warmup=args.warmup, mc_samples=args.mc_samples, mc_batch=args.mc_batch,
-                           mc_dropout=args.mc_dropout, threads=args.threads, malloc=args.malloc)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+                           mc_dropout=args.mc_dropout, threads=args.threads, malloc=args.malloc,
+                           peak_size=args.peak_size)
+    except ValueError as e:  # benchmark() checks every argument before it times anything
+        raise UsageError(str(e)) from None
     print(format_report(result["results"], modes, result["machine"]))
     print(f"malloc: {result['config']['malloc']}")
     if args.json:
@@ -402,5 +472,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.json}")
     failed = [s for s in result["results"] if s.get("error")]
     for s in failed:
-        print(f"error in {s['label']} [{s['mode']}]: {s['error']}", file=sys.stderr)
-    return 1 if failed else 0
+        print(f"failed: {s['label']} [{s['mode']}]: {s['error']}")
+    if failed:
+        raise WorkError(f"{len(failed)} of {len(result['results'])} benchmark row(s) failed (listed above)")
+    return 0

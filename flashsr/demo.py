@@ -15,6 +15,7 @@ import argparse
 from pathlib import Path
 
 from flashsr.data.layouts import find_scans, real_data_root
+from flashsr.errors import WorkError
 from flashsr.models.interpolate import BASELINES
 from flashsr.models.pretrained import default_model
 
@@ -28,28 +29,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _step(title: str, argv: list[str]) -> None:
-    from flashsr.cli import main
+    """Run one verb; its errors propagate (as they would from the verb itself), a failing exit code too."""
+    from flashsr.cli import dispatch
 
     print(f"\n== {title}\n$ flashsr {' '.join(argv)}", flush=True)
-    code = main(argv)
+    code = dispatch(argv)
     if code:
-        raise SystemExit(f"flashsr demo: step '{title}' failed with exit code {code}")
+        raise WorkError(f"demo step '{title}' failed with exit code {code}")
 
 
 def run(args: argparse.Namespace) -> int:
-    out, model = Path(args.out), args.model or default_model()
-    from flashsr.infer import Upsampler
+    from flashsr.commands._errors import check_at_least, check_out_dir, load_upsampler
 
-    try:  # validate first, then compute
-        Upsampler.load(model)
-    except (ValueError, KeyError, OSError) as e:
-        raise SystemExit(f"flashsr demo: --model {model}: {e}")
+    out, model = Path(args.out), args.model or default_model()
+    check_at_least("--frames", args.frames, 1)
+    check_out_dir(out)
+    load_upsampler(model)  # validate first, then compute
     sim = out / "sim"
     _step("simulate a test sequence", ["simulate", "--sensor", "hdl64e-kitti", "--frames", str(args.frames),
                                        "--seed", str(args.seed), "--out", str(sim)])
     models = [model, *BASELINES]
     _step("evaluate on simulated scans", ["evaluate", "--model", models[0], "--compare", *models[1:],
-                                          "--data", str(sim), "--out", str(out / "eval_sim")])
+                                          "--data", str(sim), "--out", str(out / "eval_sim"), "--overwrite"])
     first = find_scans(sim)[0]
     _step("up-sample one scan (keep every 4th beam, predict the rest)",
           ["upsample", str(first), "-o", str(out / "upsampled"), "--model", model, "--drop-beams", "4",
@@ -66,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
     real = real_data_root() / "kitti-hdl64"
     if real.is_dir():
         _step("evaluate on real KITTI scans", ["evaluate", "--model", models[0], "--compare", *models[1:],
-                                               "--data", str(real), "--out", str(out / "eval_kitti")])
+                                               "--data", str(real), "--out", str(out / "eval_kitti"),
+                                               "--overwrite"])
     else:
         print(f"\n(real KITTI scans not found at {real}; set FLASHSR_REAL_DATA to score on them)")
     drawn = f", figure {figure}" if figure else ""

@@ -2,7 +2,8 @@
 
 ``flashsr evaluate --model NAME|CKPT [--compare M2 M3 ...] --data DIR --out DIR [--protocol tulip|valid|both]``
 
-Each scan under ``--data`` (:func:`flashsr.data.find_scans`) is projected with the sensor (ground truth, metres),
+Each scan under ``--data`` (:func:`flashsr.data.find_scans`), or each complete rotation of a capture (``.pcap``,
+on the capture's own sensor; Ouster: its destaggered image), is projected with the sensor (ground truth, metres),
 rows ``0::factor`` are the model's input (network space ``log1p(r/80)``), and the raw prediction (metres, before
 any clipping or copy-back, which the protocol does) is scored by :func:`flashsr.metrics.evaluate_frame`.
 ``--protocol both`` (the default) scores every prediction under both protocols, so the model runs once.
@@ -11,7 +12,12 @@ Written atomically into ``--out``: ``metrics.csv`` (one row per frame, model and
 (protocols, dataset, models, git commit, sensor, settings, frame count, means and undefined counts) and
 ``table.md`` (the paper's layout: Table I overall MAE/CD/IoU/F1, Table II near/far, Table III precision/recall;
 then Table IV, the error by surface class of :mod:`flashsr.surface`, pooled over all frames, once for both
-protocols since it only uses valid ground-truth pixels: ``summary.json`` ``"surface"``).
+protocols since it only uses valid ground-truth pixels: ``summary.json`` ``"surface"``). An earlier evaluation in
+``--out`` is replaced only with ``--overwrite``.
+
+Every argument is checked before any model runs (exit 2). A scan that cannot be read, or whose points do not fit
+the sensor's field of view (a scan of another sensor, :func:`flashsr.projection.check_sensor_fit`), is listed on
+stdout and in ``summary.json`` ``"failed"``, the others are scored and written, and the command exits 1.
 """
 from __future__ import annotations
 
@@ -20,23 +26,33 @@ import csv
 import io
 import json
 import math
+import itertools
 import subprocess
-import sys
 from pathlib import Path
+from typing import Callable, Iterable, Iterator
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
 from flashsr import __version__
+from flashsr.commands._errors import (check_at_least, check_columns, check_device, check_input, check_results_dir,
+                                      first_line, load_sensor, load_upsampler)
 from flashsr.data import find_scans, load_range_image
+from flashsr.errors import UsageError, WorkError
 from flashsr.infer import Upsampler
+from flashsr.io import ScanFileError, output_name, write_text_atomic
 from flashsr.models import is_learned
-from flashsr.io import write_text_atomic
+from flashsr.models.mc_dropout import dropout_layers
 from flashsr.models.interpolate import BASELINES
 from flashsr.metrics import DEFAULT_BINS, PROTOCOLS, RANGE_WINDOW, aggregate, check_bins, evaluate_frame, metric_name
 from flashsr.projection import downsample
 from flashsr.sensors import Sensor
+from flashsr.sources import Capture, CaptureError, is_capture, open_capture, rotation_image
 from flashsr.surface import CLASSES, EDGE_MIN, SMOOTH_MAX, WITHIN_FRACTION, SurfaceStats, surface_classes
+
+#: What ``--out`` receives; an earlier evaluation's files are replaced only with ``--overwrite``.
+RESULT_FILES = ("metrics.csv", "summary.json", "table.md")
 
 def _bin(text: str) -> tuple[str, tuple[float, float]]:
     try:
@@ -51,7 +67,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compare", nargs="*", default=None, metavar="MODEL",
                    help=f"more models for the same table (default: {BASELINES[0]}, the strongest "
                         f"interpolation measured on real scans; a bare --compare drops it)")
-    p.add_argument("--data", required=True, type=Path, help="folder of scans (KITTI raw/odometry or plain) or a file")
+    p.add_argument("--data", required=True, type=Path,
+                   help="folder of scans (KITTI raw/odometry or plain), a scan file, or a sensor capture (.pcap: its "
+                        "complete rotations, on the capture's own sensor)")
     p.add_argument("--out", required=True, type=Path, help="output folder for metrics.csv, summary.json, table.md")
     p.add_argument("--sensor", default=None,
                    help="sensor name or YAML (default: the checkpoints' sensor, else kitti-tulip)")
@@ -61,7 +79,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="MC-dropout passes (0: off): the mean in metres, with LiDAR-SR's filter (mc_filter: pixels "
                         "with std > 0.03 x mean emptied); needs --model with dropout; learned --compare models "
                         "get it too, parameter-free baselines are scored as they are")
-    p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N scans (sorted)")
+    p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N >= 1 scans (sorted)")
+    p.add_argument("--columns", type=int, default=None,
+                   help="float32 values per point in raw .bin scans (default 4; 5 for VLP-16/Ouster/nuScenes files)")
+    p.add_argument("--overwrite", action="store_true", help="replace the results of an earlier evaluation in --out")
     p.add_argument("--voxel-size", type=float, default=0.1, help="voxel edge for IoU/P/R/F1, metres")
     p.add_argument("--bins", nargs="+", type=_bin, default=list(DEFAULT_BINS.items()), metavar="NAME:LO:HI",
                    help="range bins [LO, HI) metres (default near:0:30 far:30:60)")
@@ -84,14 +105,18 @@ def predict(upsampler: Upsampler, gt: torch.Tensor, mc_samples: int = 0) -> tupl
 def load_upsamplers(models: list[str], device: str, sensor: "Sensor | str | None",
                     edge_filter: float | None = None) -> tuple[dict[str, Upsampler], Sensor]:
     """``{spec: Upsampler}`` for checkpoints / registry names and the one sensor they share (``sensor`` when
-    given); ``ValueError`` when the checkpoints were trained for different sensors and none is given.
-    ``edge_filter``: :class:`Upsampler`'s floating-point remedy, for every model."""
-    upsamplers = {m: Upsampler.load(m, device=device, sensor=sensor) for m in models}
+    given); :class:`UsageError` naming the model that does not load, or when the checkpoints were trained for
+    different sensors and none is given. ``edge_filter``: :class:`Upsampler`'s floating-point remedy, for every
+    model."""
+    upsamplers = {m: load_upsampler(m, device=device, sensor=sensor) for m in models}
     for u in upsamplers.values():
-        u.edge_filter = edge_filter
+        try:
+            u.edge_filter = edge_filter
+        except ValueError as e:
+            raise UsageError(f"--edge-filter: {first_line(e)}") from None
     sensors = {u.sensor for u in upsamplers.values()}
     if len(sensors) > 1:
-        raise ValueError(f"the models use different sensors ({', '.join(s.name for s in sensors)}); pass --sensor")
+        raise UsageError(f"the models use different sensors ({', '.join(s.name for s in sensors)}); pass --sensor")
     return upsamplers, sensors.pop()
 
 
@@ -214,17 +239,46 @@ def surface_markdown(summary: dict) -> list[str]:
     return lines
 
 
-def score(upsamplers: dict[str, Upsampler], files: list[Path], root: Path, sensor: Sensor, protocols: tuple[str, ...],
+#: A frame to score: its name (the scan's path relative to the data root, or ``<capture>_r<index>``) and a
+#: loader of its ``(H, W)`` float32 ground truth in metres.
+Frame = tuple[str, Callable[[], np.ndarray]]
+
+
+def scan_frames(files: list[Path], root: Path, sensor: Sensor, columns: int | None = None) -> list[Frame]:
+    """The frames of scan files: each projected with ``sensor`` when loaded, refused when its points do not fit
+    the sensor's field of view."""
+    return [(str(f.relative_to(root)), lambda f=f: load_range_image(f, sensor, columns=columns, check_fov=True))
+            for f in files]
+
+
+def capture_frames(capture: Capture, sensor: Sensor, limit: int | None = None) -> Iterator[Frame]:
+    """The complete rotations of a capture (decoded as they are scored), the first ``limit`` of them."""
+    stem = output_name(capture.path, "")
+    for rot in itertools.islice(capture, limit):
+        yield f"{stem}_r{rot.index:06d}", lambda rot=rot: rotation_image(rot, sensor)
+
+
+def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sensor, protocols: tuple[str, ...],
           *, device: str, mc_samples: int, voxel_size: float, bins: dict[str, tuple[float, float]],
-          surface: dict[str, SurfaceStats] | None = None) -> list[tuple[str, str, str, dict[str, float]]]:
-    """``(model, protocol, frame path relative to root, metrics)`` for every frame, model and protocol.
+          surface: dict[str, SurfaceStats] | None = None, failed: dict[str, str] | None = None,
+          total: int | None = None) -> list[tuple[str, str, str, dict[str, float]]]:
+    """``(model, protocol, frame name, metrics)`` for every frame (:data:`Frame`), model and protocol.
 
     ``mc_samples`` applies to the first model and every learned one (baselines are deterministic). With
     ``surface`` (``{model: SurfaceStats}``, filled in here), each model's raw prediction is also pooled by
-    surface class (:mod:`flashsr.surface`; once per frame, whatever the protocols)."""
+    surface class (:mod:`flashsr.surface`; once per frame, whatever the protocols). A scan that cannot be read,
+    or that is another sensor's (:func:`flashsr.projection.check_sensor_fit`), raises; with ``failed`` it is
+    recorded there (``{name: reason}``), announced on stdout, and the evaluation goes on."""
     scores = []
-    for path in tqdm(files, desc="evaluate", unit="frame"):
-        gt = torch.from_numpy(load_range_image(path, sensor)).to(device)
+    for frame, load in tqdm(frames, desc="evaluate", unit="frame", total=total, disable=None):
+        try:
+            gt = torch.from_numpy(load()).to(device)
+        except (ScanFileError, OSError) as e:
+            if failed is None:
+                raise
+            failed[frame] = first_line(e)
+            tqdm.write(f"skipped {failed[frame]}")
+            continue
         classes = {}  # (factor, offset) -> surface classes of this frame, shared by models that keep the same rows
         for i, (name, upsampler) in enumerate(upsamplers.items()):
             # MC dropout for the first model and every learned one; parameter-free baselines are deterministic
@@ -234,9 +288,9 @@ def score(upsamplers: dict[str, Upsampler], files: list[Path], root: Path, senso
                 try:
                     metrics = evaluate_frame(pred, gt, sensor, protocol, upsampler.factor, voxel_size=voxel_size,
                                              bins=bins)
-                except ValueError as e:
-                    raise ValueError(f"{path}, model {name}: {e}") from e
-                scores.append((name, protocol, str(path.relative_to(root)), metrics))
+                except ValueError as e:  # a NaN prediction: the model is broken, not the scan
+                    raise WorkError(f"{frame}, model {name}: {first_line(e)}") from e
+                scores.append((name, protocol, frame, metrics))
             if surface is not None:
                 rows = (upsampler.factor, upsampler.offset)
                 if rows not in classes:
@@ -249,31 +303,50 @@ def run(args: argparse.Namespace) -> int:
     compare = list(BASELINES[:1]) if args.compare is None and args.model else args.compare or []
     models = list(dict.fromkeys(([args.model] if args.model else []) + compare))
     if not models:
-        print("flashsr evaluate: error: give --model and/or --compare", file=sys.stderr)
-        return 2
+        raise UsageError("give --model and/or --compare")
+    check_at_least("--limit", args.limit, 1)
+    check_at_least("--mc-samples", args.mc_samples, 0)
+    check_at_least("--voxel-size", args.voxel_size, 0, strict=True)
+    check_columns(args.columns)
+    check_device(args.device)
+    check_results_dir(args.out, RESULT_FILES, args.overwrite)
+    bins = dict(args.bins)
     try:
-        bins = dict(args.bins)
         check_bins(bins)
+    except ValueError as e:
+        raise UsageError(f"--bins: {first_line(e)}") from None
+    if is_capture(args.data):  # the capture says its sensor; --sensor only names a Velodyne model it does not say
+        try:
+            capture = open_capture(args.data, sensor=args.sensor)
+        except CaptureError as e:
+            raise UsageError(first_line(e)) from None
+        upsamplers, sensor = load_upsamplers(models, args.device, capture.sensor, args.edge_filter)
+        frames, total = capture_frames(capture, sensor, args.limit), None
+    else:
+        check_input(args.data, folder=True)
         files = find_scans(args.data)[: args.limit]
         if not files:
-            raise FileNotFoundError(f"{args.data}: no scan files found")
-        upsamplers, sensor = load_upsamplers(models, args.device, args.sensor, args.edge_filter)
-    except (ValueError, KeyError, OSError) as e:
-        print(f"flashsr evaluate: error: {e}", file=sys.stderr)
-        return 2
+            raise UsageError(f"--data {args.data}: no scan files found")
+        sensor = load_sensor(args.sensor) if args.sensor else None
+        upsamplers, sensor = load_upsamplers(models, args.device, sensor, args.edge_filter)
+        frames = scan_frames(files, args.data if args.data.is_dir() else args.data.parent, sensor, args.columns)
+        total = len(frames)
+    if args.mc_samples and not dropout_layers(upsamplers[models[0]].model):
+        raise UsageError(f"--mc-samples {args.mc_samples}: {models[0]} has no dropout layer (MC dropout needs one; "
+                         "see docs/models.md, 'MC dropout')")
     protocols = PROTOCOLS if args.protocol == "both" else (args.protocol,)
-    try:
-        surface: dict[str, SurfaceStats] = {}
-        scores = score(upsamplers, files, args.data if args.data.is_dir() else args.data.parent, sensor, protocols,
-                       device=args.device, mc_samples=args.mc_samples, voxel_size=args.voxel_size, bins=bins,
-                       surface=surface)
-    except ValueError as e:  # a bad scan file, a model without dropout for MC, a NaN prediction
-        print(f"flashsr evaluate: error: {e}", file=sys.stderr)
-        return 1
+    surface: dict[str, SurfaceStats] = {}
+    failed: dict[str, str] = {}
+    scores = score(upsamplers, frames, sensor, protocols, device=args.device, mc_samples=args.mc_samples,
+                   voxel_size=args.voxel_size, bins=bins, surface=surface, failed=failed, total=total)
+    n_frames = len({f for _, _, f, _ in scores}) + len(failed)
+    if len(failed) == n_frames:
+        raise WorkError(f"none of the {n_frames} scan(s) could be scored (listed above); nothing written")
     summary = {
         "protocols": list(protocols), "dataset": str(args.data.resolve()), "models": models,
         "commit": git_commit(), "flashsr_version": __version__, "sensor": sensor.to_dict(),
-        "factor": {m: u.factor for m, u in upsamplers.items()}, "n_frames": len(files),
+        "factor": {m: u.factor for m, u in upsamplers.items()}, "n_frames": n_frames - len(failed),
+        "failed": failed,
         "voxel_size": args.voxel_size, "bins": bins, "range_window": list(RANGE_WINDOW),
         "mc_samples": args.mc_samples, "edge_filter": args.edge_filter,
         "results": {m: {p: aggregate(s for m2, p2, _, s in scores if (m2, p2) == (m, p)) for p in protocols}
@@ -288,4 +361,7 @@ def run(args: argparse.Namespace) -> int:
     write_text_atomic(args.out / "summary.json", json.dumps(_json_safe(summary), indent=1) + "\n")
     write_text_atomic(args.out / "table.md", table)
     print(table + f"\nwrote {args.out}/metrics.csv, summary.json, table.md")
+    if failed:
+        raise WorkError(f"{len(failed)} of {n_frames} scan(s) could not be scored (listed above); the table holds "
+                        f"the other {n_frames - len(failed)}")
     return 0

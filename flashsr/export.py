@@ -24,7 +24,6 @@ import contextlib
 import copy
 import io
 import math
-import sys
 import warnings
 from pathlib import Path
 from typing import Iterator
@@ -33,6 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from flashsr.errors import UsageError, WorkError
 from flashsr.io import atomic_write
 
 FORMATS = {"onnx": ".onnx", "torchscript": ".pt"}
@@ -166,54 +166,44 @@ def check_input_size(model: nn.Module, height: int, width: int) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from flashsr.infer import Upsampler
-
-    def fail(message: str, code: int = 2) -> int:
-        print(f"error: {message}", file=sys.stderr)
-        return code
+    from flashsr.commands._errors import check_out_file, first_line, load_upsampler
 
     if args.height < 1 or args.width < 1:
-        return fail(f"--height and --width must be >= 1, got {args.height}x{args.width}")
+        raise UsageError(f"--height and --width must be >= 1, got {args.height}x{args.width}")
     if not args.tol > 0:
-        return fail(f"--tol must be > 0, got {args.tol:g}")
+        raise UsageError(f"--tol must be > 0, got {args.tol:g}")
     out = Path(args.out or Path(args.model).stem + FORMATS[args.format])
     # --overwrite replaces an earlier export, never an input (the checkpoint, through a symlink or a hard link)
     for src in _input_files(args.model):
         if same_file(src, out):
-            return fail(f"--out {out} is the input model {src}; choose another output file")
+            raise UsageError(f"--out {out} is the input model {src}; choose another output file")
     if out.is_dir():
-        return fail(f"--out {out} is a directory; give a file name, e.g. {out / (Path(args.model).stem + FORMATS[args.format])}")
-    if out.exists() and not args.overwrite:
-        return fail(f"{out}: exists; pass --overwrite to replace")
-    if out.parent.exists() and not out.parent.is_dir():
-        return fail(f"--out {out}: {out.parent} is not a directory")
-    try:
-        model = Upsampler.load(args.model).model
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        return fail(f"--model {args.model}: {str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}")
+        raise UsageError(f"--out {out} is a directory; give a file name, e.g. "
+                         f"{out / (Path(args.model).stem + FORMATS[args.format])}")
+    check_out_file("--out", out, args.overwrite)
+    model = load_upsampler(args.model).model
     try:
         check_input_size(model, args.height, args.width)
     except ValueError as e:
-        return fail(f"--height {args.height} --width {args.width}: {str(e).splitlines()[0]}")
+        raise UsageError(f"--height {args.height} --width {args.width}: {first_line(e)}") from None
     try:
         data = export(model, args.format, args.height, args.width)
     except Exception as e:  # noqa: BLE001 - a model that does not trace/export is a failure of the work, not usage
-        return fail(f"{args.format} export failed: {type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''}; "
-                    "not written", 1)
+        raise WorkError(f"{args.format} export failed: {type(e).__name__}: {first_line(e)}; not written") from None
     try:
         diffs = parity(model, data, args.format, args.height, args.width)
     except Exception as e:  # noqa: BLE001 - an exported file that cannot run at some batch size is a failed check
-        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        return fail(f"the exported model fails to run: {type(e).__name__}: {first}; not written", 1)
+        raise WorkError(f"the exported model fails to run: {type(e).__name__}: {first_line(e)}; not written") \
+            from None
     worst = max(diffs.values())
     print(f"{args.format} parity vs PyTorch: "
           + ", ".join(f"batch {b}: max abs diff {d:.3g}" for b, d in diffs.items()))
     if not worst < args.tol:
-        return fail(f"max abs diff {worst:.3g} >= {args.tol:g}; not written", 1)
+        raise WorkError(f"max abs diff {worst:.3g} >= {args.tol:g}; not written")
     try:
         with atomic_write(out, overwrite=args.overwrite) as f:
             f.write(data)
     except OSError as e:
-        return fail(f"{out}: cannot write ({e.strerror or e}); not written", 1)
+        raise WorkError(f"{out}: cannot write ({e.strerror or e}); not written") from None
     print(f"{out}: {len(data) / 1e6:.1f} MB")
     return 0

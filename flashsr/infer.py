@@ -30,10 +30,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from flashsr.errors import UsageError
 from flashsr.models import create_model, is_learned, list_models
 from flashsr.models.interpolate import BASELINES
 from flashsr.models.mc_dropout import mc_filter, mc_predict
-from flashsr.models.pretrained import shipped_models, weights_path
+from flashsr.models.pretrained import shipped_for, shipped_models, weights_path
 from flashsr.projection import (check_encoding, clip_range, from_network, point_rows, project, to_network,
                                 unproject)
 from flashsr.sensors import DEFAULT_SENSOR, Sensor, get_sensor, sensor_from_dict
@@ -48,12 +49,60 @@ def official_family(keys: Iterable[str]) -> str:
     return "flash" if any(k in key for key in keys for k in _FLASH_KEYS) else "tulip"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UsageError, ValueError):
     """A file given as a model that is not a loadable checkpoint (the message names the file and the reason)."""
 
 
+class SensorMismatch(UsageError, ValueError):
+    """A checkpoint asked to up-sample for a sensor other than the one it was trained for."""
+
+
 def _reason(e: BaseException) -> str:
-    return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    """The first sentence of ``e``'s message (torch's load errors run to a paragraph), else its type name."""
+    text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    return text.split(". ", 1)[0]
+
+
+#: Vertical field of view a checkpoint tolerates between its training sensor and the one it is applied to, deg.
+FOV_TOLERANCE_DEG = 1.0
+
+
+def check_trained_sensor(trained: Sensor, given: Sensor, model: str) -> None:
+    """Refuse (:class:`SensorMismatch`) a sensor whose beam count or vertical field of view (beyond
+    :data:`FOV_TOLERANCE_DEG` at either end) differs from the one the model was trained for: the model would
+    predict rows of a geometry it never saw. Same geometry, other calibration (``kitti-tulip`` vs
+    ``hdl64e-kitti``) passes."""
+    a, b = trained.row_elevations_deg(), given.row_elevations_deg()
+    if trained.beams != given.beams or max(abs(a.min() - b.min()), abs(a.max() - b.max())) > FOV_TOLERANCE_DEG:
+        raise SensorMismatch(f"{model} was trained for sensor {trained.name} ({trained.beams} beams, "
+                             f"{a.min():+.1f}..{a.max():+.1f} deg), not {given.name} ({given.beams} beams, "
+                             f"{b.min():+.1f}..{b.max():+.1f} deg); up-sample scans of its own sensor, or train a "
+                             f"model for {given.name}")
+
+
+def target_sensor(upsampler: "Upsampler", source: Sensor, drop_beams: int | None = None,
+                  model: str = "the model") -> Sensor:
+    """The layout a scan of a sensor that says what it is (a capture, driver packets, a live stream) is up-sampled
+    onto: the source's own with ``drop_beams`` (it is the high-res sensor), else the source made ``factor`` times
+    denser (:meth:`~flashsr.sensors.Sensor.high_res`: its rows are exactly the source's). A learned model trained
+    for another geometry is refused (:class:`SensorMismatch`), naming the shipped models that fit."""
+    target = source if drop_beams else source.high_res(upsampler.factor, upsampler.offset)
+    if is_learned(upsampler.model):
+        try:
+            check_trained_sensor(upsampler.sensor, target, model)
+        except SensorMismatch as e:
+            hint = [f"shipped for it: {', '.join(fits)}"] if (fits := shipped_for(target)) else []
+            if not drop_beams and (fits := shipped_for(source)):
+                hint.append(f"{source.name} is the high-res sensor of {', '.join(fits)}: add --drop-beams "
+                            f"{upsampler.factor} to up-sample its rows 0::{upsampler.factor}")
+            raise SensorMismatch(str(e) + "".join(f"; {h}" for h in hint)) from None
+    return target
+
+
+def model_for(source: Sensor, factor: int = 4) -> str:
+    """The shipped model trained for ``source`` made ``factor`` times denser, else ``bilinear_skip`` (the
+    strongest interpolation, which fits every sensor): the default model of sensor streams."""
+    return next(iter(shipped_for(source.high_res(factor))), BASELINES[0])
 
 
 def model_upscale(model: nn.Module, default: int = 4) -> int:
@@ -152,7 +201,8 @@ class Upsampler:
         A flashsr checkpoint carries its model config (residual base included), sensor, factor, range encoding
         (and training ``range_window``, used as ``input_window``); an official one is the KITTI setup:
         ``kitti-tulip`` sensor, factor 4, and for FLASH the 2-80 m input window of its training script.
-        ``sensor`` overrides the stored sensor; ``overrides`` go to ``load_official`` (e.g. ``dropout=0.1`` for
+        ``sensor`` overrides the stored sensor (same beams and vertical field of view, else
+        :class:`SensorMismatch`: :func:`check_trained_sensor`); ``overrides`` go to ``load_official`` (e.g. ``dropout=0.1`` for
         MC dropout). A file that is neither raises :class:`CheckpointError` naming it and the reason.
         """
         path = Path(path)
@@ -165,8 +215,10 @@ class Upsampler:
                 model, meta = load_model(path, device=str(device))
             except Exception as e:  # safetensors' SafetensorError, bad metadata, a state dict that does not fit
                 raise CheckpointError(f"{path}: not a readable flashsr checkpoint ({_reason(e)})") from None
-            window = meta.get("range_window")
-            return cls(model, sensor=sensor or sensor_from_dict(meta["sensor"]), factor=meta.get("factor"),
+            window, trained = meta.get("range_window"), sensor_from_dict(meta["sensor"])
+            if sensor is not None:
+                check_trained_sensor(trained, get_sensor(sensor), str(path))
+            return cls(model, sensor=sensor or trained, factor=meta.get("factor"),
                        device=device, amp=amp, input_window=tuple(window) if window else None,
                        encoding=meta.get("encoding", "log"))
         from flashsr.models.official import load_official, read_checkpoint
@@ -177,6 +229,8 @@ class Upsampler:
             raise CheckpointError(f"{path}: not a safetensors file and not an official checkpoint that loads "
                                   f"with weights_only=True ({_reason(e)})") from None
         family = family or official_family(checkpoint.get("model", checkpoint))
+        if sensor is not None:
+            check_trained_sensor(get_sensor(DEFAULT_SENSOR), get_sensor(sensor), str(path))
         return cls(load_official(checkpoint, family, **overrides), sensor=sensor or DEFAULT_SENSOR, factor=4,
                    device=device, amp=amp, input_window=(2.0, 80.0) if family.startswith("flash") else None)
 

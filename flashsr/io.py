@@ -2,7 +2,8 @@
 
 Readers (by suffix): KITTI ``.bin`` (float32 x, y, z, intensity), nuScenes ``.pcd.bin`` (float32 x5), ``.npy``
 (``(N, >=3)`` points, or an ``(H, W)`` / ``(H, W, C)`` range image with channel 0 = metres), ``.pcd`` (ASCII and
-binary), ``.ply`` (ASCII and binary). Writers: ``.bin``, ``.pcd`` (binary), ``.ply`` (binary little-endian), ``.npy``.
+binary), ``.ply`` (ASCII and binary). Writers: ``.bin``, ``.pcd`` (binary), ``.ply`` (binary little-endian), ``.npy``,
+``.las`` (and ``.laz`` where laspy has a LAZ backend; see :func:`_write_las`).
 
 Policy for bad data: files that are empty, truncated or of the wrong shape raise :class:`ScanFileError` naming the
 file and the problem. Points with NaN/Inf coordinates are dropped with a warning by default
@@ -113,7 +114,8 @@ def _read_raw(path: Path, size: int, columns: int) -> np.ndarray:
     record = 4 * columns
     if size % record:
         hints = [c for c in (3, 4, 5, 6) if c != columns and size % (4 * c) == 0]
-        hint = f"; the size fits {hints[0]} columns (pass columns={hints[0]})" if hints else ""
+        hint = f"; the size fits {hints[0]} columns (pass --columns {hints[0]}, columns={hints[0]} in Python)" \
+            if hints else ""
         raise ScanFileError(path, f"size {size} bytes is not a multiple of the {record}-byte record "
                                   f"({columns} float32 per point){hint}")
     return np.fromfile(path, dtype="<f4").reshape(-1, columns)
@@ -292,6 +294,36 @@ def _write_ply(f, points: np.ndarray) -> None:
     f.write(np.ascontiguousarray(points, dtype="<f4").tobytes())
 
 
+# --- LAS ---------------------------------------------------------------------------------------------------------
+
+def _check_laz() -> None:
+    import laspy
+
+    if not laspy.LazBackend.detect_available():
+        raise ValueError("writing .laz needs a LAZ backend for laspy (pip install 'laspy[lazrs]'); or write .las")
+
+
+def _write_las(f, points: np.ndarray, compress: bool) -> None:
+    """LAS 1.4, point format 6: x, y, z at 0.1 mm resolution; ``intensity`` (uint16) is column 3 times 65535 when
+    every value lies in [0, 1] (LAS intensities are normalised to 16 bits), else rounded and clipped to 0-65535;
+    further columns are float32 extra dimensions ``extra0``, ``extra1``, ..."""
+    import laspy
+
+    las = laspy.LasData(laspy.LasHeader(point_format=6, version="1.4"))
+    las.header.scales = np.full(3, 1e-4)
+    las.header.offsets = np.floor(points[:, :3].min(axis=0)) if len(points) else np.zeros(3)
+    names = _field_names(points.shape[1])[4:]
+    las.add_extra_dims([laspy.ExtraBytesParams(name=n, type=np.float32) for n in names])
+    las.x, las.y, las.z = (points[:, i].astype(np.float64) for i in range(3))
+    if points.shape[1] > 3:
+        inten = points[:, 3].astype(np.float64)
+        inten = inten * 65535 if len(inten) and inten.min() >= 0 and inten.max() <= 1 else inten
+        las.intensity = np.clip(np.round(inten), 0, 65535).astype(np.uint16)
+    for i, name in enumerate(names):
+        las[name] = points[:, 4 + i]
+    las.write(f, do_compress=compress)
+
+
 # --- writing -----------------------------------------------------------------------------------------------------
 
 @contextmanager
@@ -330,14 +362,16 @@ def write_scan(path: "str | Path", points: np.ndarray, *, overwrite: bool = Fals
     """Write ``(N, >=3)`` points to ``path`` (format by suffix), atomically.
 
     ``.bin`` always holds 4 float32 columns (x, y, z, intensity; intensity 0 when absent, extra columns dropped)
-    so that KITTI readers accept it; ``.pcd``/``.ply``/``.npy`` keep every column. Existing files are never
-    replaced unless ``overwrite=True``.
+    so that KITTI readers accept it; ``.pcd``/``.ply``/``.npy`` keep every column; ``.las``/``.laz`` as in
+    :func:`_write_las`. Existing files are never replaced unless ``overwrite=True``.
     """
     path = Path(path)
     points = np.asarray(points, dtype=np.float32)
     if points.ndim != 2 or points.shape[1] < 3:
         raise ValueError(f"points must be (N, >=3), got shape {points.shape}")
     kind = scan_suffix(path)
+    if kind == ".laz":
+        _check_laz()
     with atomic_write(path, overwrite=overwrite) as f:
         if kind == ".bin":
             out = np.zeros((len(points), 4), dtype="<f4")
@@ -349,8 +383,10 @@ def write_scan(path: "str | Path", points: np.ndarray, *, overwrite: bool = Fals
             _write_pcd(f, points)
         elif kind == ".ply":
             _write_ply(f, points)
+        elif kind in (".las", ".laz"):
+            _write_las(f, points, compress=kind == ".laz")
         else:
-            raise ValueError(f"{path}: cannot write format {kind!r}; use .bin, .pcd, .ply or .npy")
+            raise ValueError(f"{path}: cannot write format {kind!r}; use .bin, .pcd, .ply, .npy or .las")
     return path
 
 

@@ -9,11 +9,13 @@ Every function here is vectorised; none loops over points.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal, TypeVar
 
 import numpy as np
 import torch
 
+from flashsr.io import ScanFileError
 from flashsr.sensors import Sensor
 
 Array = TypeVar("Array", np.ndarray, torch.Tensor)
@@ -63,6 +65,35 @@ def column_azimuths(sensor: Sensor) -> np.ndarray:
         return np.pi / 2 - h
     yaw = ((col + 0.5) / sensor.width * 2.0 - 1.0) * np.pi
     return -yaw
+
+
+#: A scan with a larger share of its points outside a sensor's vertical field of view is another sensor's scan
+#: (measured on the real scans of shared/data/real: 0-6 % for the matching sensor, 16-44 % for a VLP-16, Ouster,
+#: nuScenes or HDL-32E scan taken for KITTI's HDL-64E).
+MAX_OUTSIDE_FOV = 0.12
+
+
+def outside_fov(points: np.ndarray, sensor: Sensor) -> float:
+    """Share of the points (beyond 0.5 m) whose elevation lies outside ``sensor``'s vertical field of view: its
+    row elevations widened by half a row at either end (plus 0.5 deg for emitter offsets)."""
+    xyz = np.asarray(points[:, :3], dtype=np.float64)
+    dist = np.hypot(xyz[:, 0], xyz[:, 1])
+    keep = np.hypot(dist, xyz[:, 2]) > 0.5
+    elev = np.degrees(np.arctan2(xyz[keep, 2], dist[keep]))
+    rows = sensor.row_elevations_deg()
+    margin = (rows.max() - rows.min()) / max(sensor.beams - 1, 1) / 2 + 0.5
+    return float(((elev < rows.min() - margin) | (elev > rows.max() + margin)).mean()) if len(elev) else 0.0
+
+
+def check_sensor_fit(points: np.ndarray, sensor: Sensor, path: "str | Path") -> None:
+    """Refuse (:class:`~flashsr.io.ScanFileError`) a scan whose points do not fit ``sensor``'s field of view
+    (:func:`outside_fov` above :data:`MAX_OUTSIDE_FOV`): a scan of another sensor gives numbers without meaning."""
+    share = outside_fov(points, sensor)
+    if share > MAX_OUTSIDE_FOV:
+        rows = sensor.row_elevations_deg()
+        raise ScanFileError(path, f"{share:.0%} of its points lie outside the vertical field of view of sensor "
+                                  f"{sensor.name} ({rows.min():+.1f}..{rows.max():+.1f} deg): a scan of another "
+                                  "sensor? pass its --sensor (flashsr sensors), and a model trained for it")
 
 
 def point_rows(points: np.ndarray, sensor: Sensor) -> np.ndarray:

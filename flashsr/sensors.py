@@ -18,6 +18,7 @@ and two vertical conventions:
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -161,6 +162,26 @@ class Sensor:
             beam_heights_m=tuple(heights) if self.beam_heights_m is not None else None,
         )
 
+    def high_res(self, factor: int, offset: int = 0) -> "Sensor":
+        """The ``factor`` times denser sensor whose rows ``offset::factor`` are this sensor's rows exactly (what an
+        up-sampler of that factor predicts from this sensor's scans; the inverse of :meth:`low_res`): elevations
+        linear between measured rows and extrapolated past the first and last one, emitter heights of the
+        nearest measured row."""
+        if factor < 1 or not 0 <= offset < factor:
+            raise ValueError(f"need factor >= 1 and 0 <= offset < factor, got {factor}, {offset}")
+        rows = self.row_elevations_deg()
+        if len(rows) < 2:
+            raise ValueError(f"sensor {self.name!r} has {len(rows)} beam; up-sampling needs at least 2")
+        u = (np.arange(len(rows) * factor) - offset) / factor  # position in measured-row units
+        k = np.clip(np.floor(u).astype(np.int64), 0, len(rows) - 2)
+        elev = rows[k] + (u - k) * (rows[k + 1] - rows[k])
+        heights = self.row_heights_m()[np.clip(np.rint(u).astype(np.int64), 0, len(rows) - 1)]
+        return dataclasses.replace(
+            self, name=f"{self.name}x{factor}", beams=len(elev), elevations_deg=tuple(elev), vertical="centers",
+            fov_up_deg=None, fov_down_deg=None,
+            beam_heights_m=tuple(heights) if self.beam_heights_m is not None else None,
+        )
+
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form (for YAML/JSON and checkpoint metadata); :func:`sensor_from_dict` inverts it."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
@@ -201,6 +222,10 @@ SENSORS: dict[str, Sensor] = {
                description="Velodyne HDL-32E / nuScenes LIDAR_TOP: 32 beams, 4/3 deg step"),
         Sensor("vlp16", 16, 1024, fov_up_deg=15.0, fov_down_deg=-15.0, max_range=100.0,
                description="Velodyne VLP-16: 16 beams, 2 deg step"),
+        Sensor("vlp16-x4", 64, 1024, fov_up_deg=16.5, fov_down_deg=-15.0, max_range=100.0,
+               description="virtual 64-beam sensor with the VLP-16's field of view: 0.5 deg rows from -15 deg, "
+                           "rows 0::4 are the 16 real lasers (-15..+15 by 2); rows 61-63 extrapolate above the top "
+                           "laser"),
         Sensor("os1-32", 32, 1024, fov_up_deg=16.6, fov_down_deg=-16.6, row0="top", max_range=120.0,
                description="Ouster OS1-32 (approximate uniform FOV), destaggered, row 0 top"),
         Sensor("os1-64", 64, 1024, fov_up_deg=16.6, fov_down_deg=-16.6, row0="top", max_range=120.0,
@@ -209,6 +234,21 @@ SENSORS: dict[str, Sensor] = {
                description="Ouster OS1-128 (approximate uniform FOV), destaggered, row 0 top"),
     )
 }
+
+
+def _table_sensors() -> dict[str, Sensor]:
+    """Per-laser sensors of real Velodyne and Ouster LiDARs (``vlp16-calib``, ``os1-128-1024``, ...) from
+    ``sensor_tables.json``, which ``scripts/gen_sensor_tables.py`` writes from velodyne_decoder's built-in
+    calibrations and Ouster metadata (beam_altitude_angles, columns per frame)."""
+    data = json.loads(Path(__file__).with_name("sensor_tables.json").read_text())
+    table = {d["name"]: sensor_from_dict(d) for d in data["sensors"]}
+    clash = set(table) & set(SENSORS)
+    if clash:
+        raise ValueError(f"sensor_tables.json redefines built-in sensors {sorted(clash)}")
+    return table
+
+
+SENSORS.update(_table_sensors())
 
 DEFAULT_SENSOR = "kitti-tulip"
 

@@ -15,6 +15,10 @@ Policies, applied whenever the up-sampler becomes free:
 
 ``latency_s`` is the time from a frame's arrival to its result (queueing included); ``compute_s`` is the
 up-sampling time alone. Reading a frame's file counts as processing. Errors from reading or up-sampling propagate.
+
+The policies themselves live in :func:`apply_policy`, which takes the arrival times from any :class:`Arrivals`:
+:func:`stream` uses the fixed-rate schedule above, :mod:`flashsr.live` the real arrival of rotations from a
+sensor.
 """
 from __future__ import annotations
 
@@ -23,7 +27,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Literal
+from typing import Any, Callable, Iterable, Iterator, Literal, Protocol
 
 import numpy as np
 
@@ -78,18 +82,51 @@ def stream(source: "str | Path | Iterable[np.ndarray]", upsampler: Any, rate_hz:
     """
     if not rate_hz > 0:
         raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+    yield from apply_policy(_frames(source), _Schedule(rate_hz, clock, sleep), upsampler, policy, clock=clock,
+                            columns=columns, **upsample_kwargs)
+
+
+class Arrivals(Protocol):
+    """When the frames of a source arrive (frame ``i`` is the ``i``-th item of the source)."""
+
+    def wait(self, index: int) -> int:
+        """Block until frame ``index`` has arrived or the source has ended; return the newest frame arrived by
+        then (``>= index``; ``index`` itself when the source ended before it, which the frames then show)."""
+
+    def time(self, index: int) -> float:
+        """The arrival time of frame ``index``, in seconds of the ``clock`` given to :func:`apply_policy`."""
+
+
+class _Schedule:
+    """Frame ``i`` arrives at ``t0 + i / rate_hz``, ``t0`` the first ``clock()`` reading."""
+
+    def __init__(self, rate_hz: float, clock: Callable[[], float], sleep: Callable[[float], None]) -> None:
+        self.rate_hz, self.clock, self.sleep = rate_hz, clock, sleep
+        self.t0 = clock()
+
+    def wait(self, index: int) -> int:
+        now = self.clock()
+        arrived = math.floor((now - self.t0) * self.rate_hz + 1e-9)  # newest frame that has arrived by now
+        if arrived < index:  # up to date: wait for the next frame
+            self.sleep(max(self.time(index) - now, 0.0))
+            arrived = index
+        return arrived
+
+    def time(self, index: int) -> float:
+        return self.t0 + index / self.rate_hz
+
+
+def apply_policy(frames: Iterator[Any], arrivals: Arrivals, upsampler: Any, policy: Policy = "drop-oldest", *,
+                 clock: Callable[[], float] = time.monotonic, columns: int | None = None,
+                 **upsample_kwargs) -> Iterator[StreamResult]:
+    """The policies of the module docstring over ``frames`` (pulled lazily; a :class:`~pathlib.Path` is read
+    with :func:`flashsr.io.read_scan`, anything else goes to ``upsampler.upsample`` as it is), which arrive as
+    ``arrivals`` says; arguments as in :func:`stream`."""
     if policy not in ("drop-oldest", "block"):
         raise ValueError(f"policy must be 'drop-oldest' or 'block', got {policy!r}")
-    frames = _frames(source)
-    period = 1.0 / rate_hz
-    t0 = clock()
     next_id = 0  # first frame not yet processed or dropped
     while True:
-        now = clock()
-        arrived = math.floor((now - t0) * rate_hz + 1e-9)  # newest frame that has arrived by now
-        if arrived < next_id:  # up to date: wait for the next frame
-            sleep(max(t0 + next_id * period - now, 0.0))
-            arrived = next_id
+        arrived = arrivals.wait(next_id)
         target = arrived if policy == "drop-oldest" else next_id
         skipped = list(itertools.islice(frames, target - next_id))
         item = next(frames, _END)
@@ -101,5 +138,5 @@ def stream(source: "str | Path | Iterable[np.ndarray]", upsampler: Any, rate_hz:
         points = read_scan(item, columns=columns) if isinstance(item, Path) else item
         out = upsampler.upsample(points, **upsample_kwargs)
         done = clock()
-        yield StreamResult(out, done - (t0 + target * period), target, target - next_id, done - start)
+        yield StreamResult(out, done - arrivals.time(target), target, target - next_id, done - start)
         next_id = target + 1

@@ -26,13 +26,13 @@ import argparse
 import json
 import math
 import statistics
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from flashsr.errors import UsageError, WorkError
 from flashsr.io import write_text_atomic
 from flashsr.metrics import PROTOCOLS
 from flashsr.train.config import ConfigError, resolve_config
@@ -136,48 +136,51 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from flashsr.commands._errors import check_input, check_out_dir, first_line
     from flashsr.data import find_scans
-    from flashsr.evaluate import load_upsamplers, score
+    from flashsr.evaluate import load_upsamplers, scan_frames, score
     from flashsr.metrics import DEFAULT_BINS, aggregate
     from flashsr.sensors import get_sensor
     from flashsr.train.config import SimulateConfig, load_config
     from flashsr.train.loop import TrainingError, simulate_data, train
 
+    check_out_dir(args.out)
     try:
         study = read_study(args.study, args.overrides)
         configs = {(v, s): load_config(study.base, study.run_overrides(v, s, args.out))
                    for v in study.variants for s in study.seeds}
-    except (ValueError, ConfigError) as e:
-        print(f"flashsr study: error: {e}", file=sys.stderr)
-        return 2
+        simulate = None if study.simulate is None else SimulateConfig(**study.simulate)
+    except (ValueError, TypeError) as e:  # ConfigError is a ValueError
+        raise UsageError(first_line(e)) from None
+    if study.data is not None:  # validate first: an evaluation set without scans is refused before any training
+        check_input(study.data, folder=True)
+        if not find_scans(study.data):
+            raise UsageError(f"{args.study}: data {study.data}: no scan files found")
     for (variant, seed), cfg in configs.items():
         out = Path(cfg.train.out_dir)
         print(f"\n== train {variant}, seed {seed} -> {out}", flush=True)
         try:
             train(cfg, resume=(out / "last.safetensors").is_file())
         except TrainingError as e:
-            print(f"flashsr study: error: {variant} seed {seed}: {e}", file=sys.stderr)
-            return 1
+            raise WorkError(f"{variant} seed {seed}: {e}") from None
     data = study.data
     if data is None:
         data = args.out / "eval_data"
-        try:
-            if not data.is_dir():
-                simulate_data(SimulateConfig(**study.simulate), data)
-        except (ConfigError, TrainingError, TypeError) as e:
-            print(f"flashsr study: error: simulate {study.simulate}: {e}", file=sys.stderr)
-            return 2
+        if not data.is_dir():
+            simulate_data(simulate, data)
     files = find_scans(data)
-    if not files:
-        print(f"flashsr study: error: {data}: no scan files found", file=sys.stderr)
-        return 2
     checkpoints = {(v, s): str(Path(c.train.out_dir) / "best.safetensors") for (v, s), c in configs.items()}
     device = "cuda" if torch.cuda.is_available() else "cpu"
     sensor = get_sensor(next(iter(configs.values())).data.sensor)  # the runs' sensor, for the baselines too
     upsamplers, sensor = load_upsamplers([*checkpoints.values(), *study.compare], device, sensor)
     print(f"\n== evaluate {len(upsamplers)} models on {len(files)} frames of {data}", flush=True)
-    scores = score(upsamplers, files, data if data.is_dir() else data.parent, sensor, (study.protocol,),
-                   device=device, mc_samples=0, voxel_size=0.1, bins=DEFAULT_BINS)
+    failed: dict[str, str] = {}
+    frames = scan_frames(files, data if data.is_dir() else data.parent, sensor)
+    scores = score(upsamplers, frames, sensor, (study.protocol,), device=device, mc_samples=0, voxel_size=0.1,
+                   bins=DEFAULT_BINS, failed=failed, total=len(frames))
+    if failed:
+        raise WorkError(f"{len(failed)} of {len(files)} evaluation scan(s) could not be scored (listed above); "
+                        "fix or remove them and rerun (the trained runs are reused)")
     means = {name: aggregate(m for model, _, _, m in scores if model == name)["mean"] for name in upsamplers}
     per_run = {v: {s: means[checkpoints[(v, s)]] for s in study.seeds} for v in study.variants}
     per_run |= {name: {0: means[name]} for name in study.compare}

@@ -13,7 +13,7 @@ def test_benchmark_tiny_models(tmp_path, capsys):
     out = tmp_path / "bench.json"
     rc = main(["benchmark", "--models", "flash_tiny,tulip_tiny", "--repeats", "3", "--modes", "eager,onnx",
                "--mc-samples", "2", "--mc-batch", "2", "--width", "256", "--warmup", "1", "--threads", "1",
-               "--json", str(out)])
+               "--peak-size", "256", "--json", str(out)])
     text = capsys.readouterr().out
     assert rc == 0, text
     header = next(line for line in text.splitlines() if line.startswith("Method"))
@@ -29,6 +29,14 @@ def test_benchmark_tiny_models(tmp_path, capsys):
         assert r["repeats"] == 3 and 0 < r["latency_median_s"] <= r["latency_p90_s"]
         assert r["throughput_fps"] == pytest.approx(1 / r["latency_median_s"]) and r["peak_mb"] is not None
     assert rows[("flash_tiny", "eager")]["params"] > 0
+    # efficiency against this machine: FLOPs per call, the rate achieved and its share of the measured peak
+    assert data["machine"]["peak_gflops"]["float32"] > 0 and "matrix-product peak here, GFLOP/s: float32" in text
+    for r in rows.values():
+        assert r["gflop"] > 0 and r["gflops"] == pytest.approx(r["gflop"] / r["latency_median_s"])
+        assert r["peak_fraction"] == pytest.approx(r["gflops"] / data["machine"]["peak_gflops"]["float32"])
+    assert rows[("flash_tiny", "onnx")]["gflop"] == rows[("flash_tiny", "eager")]["gflop"]  # same products
+    mc = rows[("flash_tiny+MC(2)", "eager")]["gflop"]
+    assert rows[("flash_tiny", "eager")]["gflop"] < mc < 2 * rows[("flash_tiny", "eager")]["gflop"]  # encoder once
 
 
 def test_unknown_model_refused(capsys):
@@ -53,3 +61,24 @@ def test_compile_and_bf16_modes(capsys):
                  "--mc-samples", "0", "--width", "256", "--warmup", "1"]) == 0
     header = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("Method"))
     assert [cell.strip() for cell in header.split("|")] == ["Method", "eager", "compile", "bf16"]
+
+
+def test_int8_mode_quantises_the_linear_layers(tmp_path, capsys):
+    from torch import nn
+
+    from flashsr.bench import quantize_linear
+    from flashsr.models import create_model
+
+    model = create_model("flash_tiny").eval()
+    quantised = quantize_linear(model)
+    assert not any(type(m) is nn.Linear for m in quantised.modules())
+    assert any(type(m) is nn.Linear for m in model.modules())  # the original is left alone
+    out = tmp_path / "b.json"
+    assert main(["benchmark", "--models", "flash_tiny", "--modes", "eager,bf16,int8", "--repeats", "2",
+                 "--mc-samples", "0", "--width", "128", "--warmup", "1", "--peak-size", "256",
+                 "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert set(data["machine"]["peak_gflops"]) == {"float32", "bfloat16", "int8"}
+    fractions = {r["mode"]: r["peak_fraction"] for r in data["results"]}
+    assert set(fractions) == {"eager", "bf16", "int8"} and all(f > 0 for f in fractions.values())
+

@@ -1,12 +1,18 @@
 """Bad command lines, table-driven: every row runs one sub-command in-process (``flashsr.cli.main``) in a prepared
 workspace and checks the exit code (2: refused before writing anything, 1: the work failed), exactly one line on
 stderr naming the problem, no traceback, every input byte-identical afterwards and no output (partial, temporary
-or complete) left behind."""
+or complete) left behind. Then the cases that do some work: failures during it (exit 1), --debug, and Ctrl-C
+(exit 130) with the resume of the interrupted command."""
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -20,9 +26,10 @@ REPO = Path(__file__).resolve().parents[1]
 CHECKPOINT = REPO / "flashsr" / "weights" / "flash_tiny_sim.safetensors"
 
 
-def _cloud(seed: int, n: int = 2000, columns: int = 4) -> np.ndarray:
+def _cloud(seed: int, n: int = 2000, columns: int = 4, fov: tuple[float, float] = (-24, 2)) -> np.ndarray:
+    """A random cloud within elevations ``fov`` degrees (KITTI's HDL-64E by default; (-15, 15): a VLP-16's)."""
     rng = np.random.default_rng(seed)
-    az, el = rng.uniform(-np.pi, np.pi, n), np.radians(rng.uniform(-24, 2, n))
+    az, el = rng.uniform(-np.pi, np.pi, n), np.radians(rng.uniform(*fov, n))
     r = rng.uniform(3, 60, n)
     xyz = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], 1)
     return np.concatenate([xyz, rng.random((n, columns - 3))], 1).astype(np.float32)
@@ -43,6 +50,11 @@ def workspace(tmp_path, monkeypatch) -> Path:
     (ws / "empty").mkdir()
     (ws / "notes.txt").write_text("not a folder\n")
     (ws / "existing.npy").write_bytes(b"earlier result")
+    _cloud(4, n=2003, columns=5).tofile(ws / "five.bin")  # 5 float32 per point (VLP-16, Ouster, nuScenes .bin files)
+    _cloud(5, fov=(-15, 15)).tofile(ws / "vlp16.bin")  # a scan of another sensor than the models'
+    (ws / "earlier_eval").mkdir()
+    (ws / "earlier_eval" / "summary.json").write_text("{}\n")
+    (ws / "study_empty.yaml").write_text("base: flash_tiny_sim\nvariants: {a: {}}\ndata: empty\n")
     for drive in range(3):  # a plain dataset of three drives
         d = ws / "data" / f"drive{drive}"
         d.mkdir(parents=True)
@@ -85,6 +97,10 @@ def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
 
 
 NO_CUDA = "cuda" if not torch.cuda.is_available() else "cuda:99"
+UPSAMPLE = ["upsample", "scan.bin", "-o", "u", "--model", "bilinear_skip"]
+EVALUATE = ["evaluate", "--model", "bilinear_skip", "--data", "data", "--out", "e", "--device", "cpu"]
+FIGURE = ["figure", "scan.bin", "--model", "bilinear_skip", "--out", "f.png"]
+SIMULATE = ["simulate", "--frames", "1", "--out", "s"]
 BENCH = ["benchmark", "--models", "bicubic", "--modes", "eager", "--mc-samples", "0", "--width", "256",
          "--warmup", "0"]
 
@@ -151,6 +167,90 @@ ROWS = [
     ("benchmark-device-banana", BENCH + ["--repeats", "1", "--device", "banana"], 2, "banana"),
     ("benchmark-device-no-cuda", BENCH + ["--repeats", "1", "--device", NO_CUDA], 2, NO_CUDA),
     ("benchmark-threads-0", BENCH + ["--repeats", "1", "--threads", "0"], 2, "threads"),
+    ("benchmark-json-folder", BENCH + ["--repeats", "1", "--json", "empty"], 2, "--json empty: is a folder"),
+    # upsample
+    *[(f"upsample-{name}", UPSAMPLE + extra, 2, needle) for name, extra, needle in [
+        ("batch-0", ["--batch", "0"], "--batch must be >= 1"),
+        ("batch-negative", ["--batch", "-2"], "--batch must be >= 1"),
+        ("mc-negative", ["--mc-samples", "-1"], "--mc-samples must be >= 0"),
+        ("mc-without-dropout", ["--mc-samples", "3"], "no dropout layer"),
+        ("drop-beams-2", ["--drop-beams", "2"], "--drop-beams 2: bilinear_skip up-samples by 4"),
+        ("drop-beams-0", ["--drop-beams", "0"], "--drop-beams 0: bilinear_skip up-samples by 4"),
+        ("device-banana", ["--device", "banana"], "--device banana"),
+        ("device-no-cuda", ["--device", NO_CUDA], NO_CUDA),
+        ("columns-2", ["--columns", "2"], "--columns"),
+        ("write-std-without-mc", ["--write-std"], "--write-std"),
+        ("out-file", ["-o", "notes.txt"], "not a folder"),
+        ("model-png", ["--model", "picture.png"], "--model picture.png"),
+        ("model-untrained", ["--model", "tulip"], "no shipped weights"),
+        ("model-sensor-mismatch", ["--model", "v.safetensors", "--sensor", "vlp16"], "trained for sensor"),
+        ("unknown-sensor", ["--sensor", "banana"], "unknown sensor"),
+    ]],
+    ("upsample-missing-input", ["upsample", "nope.bin", "-o", "u", "--model", "bilinear_skip"], 2, "nope.bin"),
+    ("upsample-over-input", ["upsample", "scan.bin", "-o", ".", "--model", "bilinear_skip"], 2,
+     "would replace an input"),
+    # evaluate
+    *[(f"evaluate-{name}", EVALUATE + extra, 2, needle) for name, extra, needle in [
+        ("limit-negative", ["--limit", "-1"], "--limit must be >= 1"),
+        ("limit-0", ["--limit", "0"], "--limit must be >= 1"),
+        ("out-file", ["--out", "notes.txt"], "not a folder"),
+        ("earlier-results", ["--out", "earlier_eval"], "--overwrite"),
+        ("device-banana", ["--device", "banana"], "--device banana"),
+        ("device-no-cuda", ["--device", NO_CUDA], NO_CUDA),
+        ("mc-negative", ["--mc-samples", "-1"], "--mc-samples must be >= 0"),
+        ("mc-without-dropout", ["--mc-samples", "3"], "no dropout layer"),
+        ("columns-2", ["--columns", "2"], "--columns"),
+        ("model-nosuch", ["--model", "nosuch"], "--model nosuch"),
+        ("model-untrained", ["--model", "flash"], "no shipped weights"),
+        ("model-sensor-mismatch", ["--model", "v.safetensors", "--sensor", "vlp16"], "trained for sensor"),
+        ("empty-data", ["--data", "empty"], "no scan files"),
+        ("missing-data", ["--data", "nope"], "nope"),
+        ("bad-bins", ["--bins", "far:60:30"], "--bins"),
+    ]],
+    # figure
+    *[(f"figure-{name}", FIGURE + extra, 2, needle) for name, extra, needle in [
+        ("out-txt", ["--out", "f.txt"], "unknown figure format '.txt'"),
+        ("out-exists", ["--out", "picture.png"], "exists; pass --overwrite"),
+        ("out-is-input", ["--out", "scan.bin", "--overwrite"], "input scan"),
+        ("error-max-negative", ["--error-max", "-1"], "--error-max must be > 0"),
+        ("mc-negative", ["--mc-samples", "-1"], "--mc-samples must be >= 0"),
+        ("device-banana", ["--device", "banana"], "--device banana"),
+        ("model-nosuch", ["--model", "nosuch"], "--model nosuch"),
+    ]],
+    ("figure-five-columns", ["figure", "five.bin", "--model", "bilinear_skip", "--out", "f.png"], 2,
+     "pass --columns 5"),
+    ("figure-other-sensors-scan", ["figure", "vlp16.bin", "--model", "bilinear_skip", "--out", "f.png"], 2,
+     "outside the vertical field of view of sensor kitti-tulip"),
+    # train
+    ("train-config-png", ["train", "--config", "picture.png"], 2, "not a text file"),
+    ("train-config-missing", ["train", "--config", "nope.yaml"], 2, "nope.yaml"),
+    ("train-device-banana", ["train", "--config", "flash_tiny_sim", "train.device=banana", "train.out_dir=t"], 2,
+     "train.device"),
+    ("train-device-no-cuda", ["train", "--config", "flash_tiny_sim", f"train.device={NO_CUDA}",
+                              "train.out_dir=t"], 2, NO_CUDA),
+    # simulate
+    ("simulate-set-type", SIMULATE + ["--set", "street_width_m=abc"], 2, "street_width_m must be float"),
+    ("simulate-set-tuple", SIMULATE + ["--set", "setback_m=[1,x]"], 2, "setback_m must be tuple"),
+    ("simulate-set-unknown", SIMULATE + ["--set", "colour=1"], 2, "unknown config key"),
+    ("simulate-frames-0", ["simulate", "--frames", "0", "--out", "s"], 2, "--frames"),
+    ("simulate-out-file", ["simulate", "--frames", "1", "--out", "notes.txt"], 2, "not a folder"),
+    ("simulate-unknown-sensor", SIMULATE + ["--sensor", "banana"], 2, "unknown sensor"),
+    # study (the order docs/training.md gives: FILE --out DIR key=value)
+    ("study-empty-data", ["study", "study_empty.yaml", "--out", "so", "train.epochs=3"], 2, "no scan files"),
+    ("study-missing-file", ["study", "nope.yaml", "--out", "so"], 2, "nope.yaml"),
+    ("study-out-file", ["study", "study_empty.yaml", "--out", "notes.txt"], 2, "not a folder"),
+    # demo
+    ("demo-model-nosuch", ["demo", "--model", "nosuch", "--out", "d"], 2, "--model nosuch"),
+    ("demo-model-untrained", ["demo", "--model", "tulip", "--out", "d"], 2, "no shipped weights"),
+    ("demo-out-file", ["demo", "--out", "notes.txt"], 2, "not a folder"),
+    ("demo-frames-0", ["demo", "--frames", "0", "--out", "d"], 2, "--frames"),
+    # models
+    ("models-no-match", ["models", "nosuch*"], 2, "nosuch*"),
+    # the command line itself: one line too, not argparse's usage block
+    ("unknown-verb", ["banana"], 2, "invalid choice: 'banana'"),
+    ("bad-int", UPSAMPLE + ["--batch", "abc"], 2, "--batch: invalid int value: 'abc'"),
+    ("missing-option", ["evaluate", "--data", "data"], 2, "the following arguments are required: --out"),
+    ("unknown-option", UPSAMPLE + ["--colour", "red"], 2, "unrecognized arguments: --colour red"),
 ]
 
 
@@ -219,3 +319,158 @@ def test_prepare_writes_scans_that_share_a_frame_name(workspace, capsys):
     assert not np.array_equal(a, b)  # each from its own scan
     rc, out, _ = run_cli(["prepare", "both", "--out", "p"], capsys)
     assert rc == 0 and "written 0, already there 3, failed 0" in out
+
+
+def test_evaluate_goes_on_after_unreadable_scans(workspace, capsys):
+    """A corrupt scan and another sensor's scan among good ones: both listed on stdout, the others scored and
+    written, one line on stderr, exit 1."""
+    (workspace / "data" / "drive1" / "000002.bin").write_bytes(b"\x00" * 10)
+    shutil.copyfile(workspace / "vlp16.bin", workspace / "data" / "drive2" / "000002.bin")
+    rc, out, err = run_cli(EVALUATE, capsys)
+    assert rc == 1 and err.splitlines() == [
+        "error: 2 of 8 scan(s) could not be scored (listed above); the table holds the other 6"], err
+    assert "skipped data/drive1/000002.bin: size 10 bytes" in out
+    assert "skipped data/drive2/000002.bin: " in out and "outside the vertical field of view" in out
+    summary = json.loads((workspace / "e" / "summary.json").read_text())
+    # failures are named as the frames of metrics.csv: relative to --data
+    assert summary["n_frames"] == 6 and sorted(summary["failed"]) == ["drive1/000002.bin", "drive2/000002.bin"]
+    rc, _, err = run_cli(EVALUATE + ["--overwrite", "--limit", "2"], capsys)  # --overwrite replaces them
+    assert rc == 0 and json.loads((workspace / "e" / "summary.json").read_text())["n_frames"] == 2, err
+
+
+@pytest.mark.real
+def test_five_column_real_scans_are_scored_with_columns(real_data, tmp_path, capsys):
+    """VLP-16 .bin files hold 5 float32 per point: --columns 5 (and the sensor) scores them; a KITTI model is
+    refused for them (--sensor vlp16: exit 2), and without --sensor the scans do not fit its sensor (exit 1)."""
+    data = real_data / "velodyne-vlp16"
+    argv = ["evaluate", "--model", "bilinear_skip", "--data", str(data), "--device", "cpu", "--columns", "5"]
+    rc, out, err = run_cli(argv + ["--sensor", "vlp16", "--out", str(tmp_path / "ok")], capsys)
+    assert rc == 0 and "vlp16" in (tmp_path / "ok" / "table.md").read_text(), err
+    rc, _, err = run_cli(argv + ["--model", "flash_small", "--sensor", "vlp16", "--out", str(tmp_path / "a")],
+                         capsys)
+    assert rc == 2 and "was trained for sensor kitti-tulip" in err and len(err.splitlines()) == 1, err
+    rc, out, err = run_cli(argv + ["--model", "flash_small", "--out", str(tmp_path / "b")], capsys)
+    assert rc == 1 and len(err.splitlines()) == 1 and "none of the 2 scan(s) could be scored" in err, err
+    assert out.count("outside the vertical field of view of sensor kitti-tulip") == 2
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_simulate_refused_set_leaves_nothing_for_the_corrected_retry(workspace, capsys):
+    rc, _, err = run_cli(SIMULATE + ["--sequences", "1", "--set", "street_width_m=abc"], capsys)
+    assert rc == 2 and not (workspace / "s").exists(), err
+    rc, out, err = run_cli(SIMULATE + ["--sequences", "1", "--set", "street_width_m=12"], capsys)
+    assert rc == 0 and "written 1 scans" in out, err
+
+
+def test_debug_prints_the_traceback_too(workspace, capsys, monkeypatch):
+    rc, _, err = run_cli(["--debug", "models", "nosuch"], capsys)
+    assert rc == 2 and "Traceback" in err and err.splitlines()[-1].startswith("error: no registered model")
+    monkeypatch.setenv("FLASHSR_DEBUG", "1")
+    rc, _, err = run_cli(["models", "nosuch"], capsys)
+    assert rc == 2 and "Traceback" in err
+
+
+@pytest.mark.slow
+def test_ctrl_c_ends_with_one_line_and_a_rerun_resumes(tmp_path):
+    """SIGINT in the middle of an upsample: exit 130, one stderr line, only complete outputs (no temporary
+    files); the rerun keeps them, skips them and writes the rest."""
+    src, out = tmp_path / "in", tmp_path / "out"
+    src.mkdir()
+    _cloud(7, n=120_000).tofile(src / "000000.bin")
+    for i in range(1, 60):
+        os.link(src / "000000.bin", src / f"{i:06d}.bin")
+    before = snapshot(src)
+    cmd = [sys.executable, "-m", "flashsr.cli", "upsample", str(src), "-o", str(out), "--model", "bilinear_skip",
+           "--batch", "1"]
+    child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while child.poll() is None and not any(out.glob("*.bin")) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    child.send_signal(signal.SIGINT)
+    _, err = child.communicate(timeout=60)
+    assert child.returncode == 130, err
+    assert err.splitlines() == ["error: interrupted (Ctrl-C); finished outputs are kept, unfinished ones were not "
+                                "written"]
+    kept = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert kept and len(kept) < 60 and not [n for n in kept if n.startswith(".")]  # no partial (temporary) file
+    rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert f"written {60 - len(kept)}, skipped {len(kept)} existing, failed 0" in rerun.stdout
+    assert {n: (out / n).read_bytes() for n in kept} == kept
+    assert len({p.read_bytes() for p in out.iterdir()}) == 1  # one input, 60 names: every output complete
+    assert snapshot(src) == before
+
+
+# ------------------------------------------------------------------ sensor captures, ROS bags and live streams
+@pytest.fixture
+def sensor_workspace(real_data, tmp_path, monkeypatch) -> Path:
+    """Copies of real captures and a real bag, and broken ones, as the current folder."""
+    ws = tmp_path / "sws"
+    ws.mkdir()
+    pcap = real_data / "pcap"
+    shutil.copy(pcap / "velodyne_example.pcap", ws / "vlp16.pcap")
+    shutil.copy(pcap / "velodyne_vlp16.pcap", ws / "wrong_id.pcap")  # HDL-32E product id, VLP-16 packets
+    shutil.copy(pcap / "ouster_example.pcap", ws / "os64.pcap")
+    (ws / "os64_no_metadata").mkdir()
+    shutil.copy(pcap / "ouster_example.pcap", ws / "os64_no_metadata" / "capture.pcap")
+    shutil.copy(pcap / "ouster_example.json", ws / "os64.json")
+    data = (pcap / "velodyne_example.pcap").read_bytes()
+    (ws / "truncated.pcap").write_bytes(data[: len(data) // 2 + 7])
+    (ws / "text.pcap").write_text("not a capture\n")
+    shutil.copytree(real_data / "rosbag" / "nebula_vlp16", ws / "vlp16_bag")
+    shutil.copy(real_data / "rosbag" / "embag_luminar_test.bag", ws / "luminar.bag")
+    (ws / "earlier.mcap").write_bytes(b"an earlier recording")
+    monkeypatch.chdir(ws)
+    return ws
+
+
+SENSOR_CASES = [
+    ("upsample-capture-model-of-another-sensor", ["upsample", "vlp16.pcap", "-o", "o", "--model", "flash_small"],
+     2, "trained for sensor kitti-tulip"),
+    ("upsample-capture-full-res-needs-drop-beams", ["upsample", "os64.pcap", "-o", "o", "--model",
+                                                   "tulip_tiny_os1-64"], 2, "add --drop-beams 4"),
+    ("upsample-capture-truncated", ["upsample", "truncated.pcap", "-o", "o", "--model", "bilinear_skip"], 2,
+     "truncated"),
+    ("upsample-capture-not-a-pcap", ["upsample", "text.pcap", "-o", "o", "--model", "bilinear_skip"], 2,
+     "not a pcap file"),
+    ("upsample-capture-wrong-product-id", ["upsample", "wrong_id.pcap", "-o", "o", "--model", "bilinear_skip"], 2,
+     "--sensor vlp16"),
+    ("upsample-capture-no-metadata", ["upsample", "os64_no_metadata/capture.pcap", "-o", "o", "--model",
+                                      "bilinear_skip"], 2, "metadata"),
+    ("upsample-captures-with-scans", ["upsample", "vlp16.pcap", "os64.json", "-o", "o", "--model",
+                                      "bilinear_skip"], 2, "separate runs"),
+    ("upsample-bag-no-such-topic", ["upsample", "vlp16_bag", "--topic", "/nope", "-o", "o", "--model",
+                                    "bilinear_skip"], 2, "/velodyne_packets"),
+    ("upsample-bag-onto-itself", ["upsample", "vlp16_bag", "-o", "vlp16_bag", "--model", "bilinear_skip"], 2,
+     "vlp16_bag"),
+    ("upsample-bag-without-rings", ["upsample", "luminar.bag", "--topic", "/luminar_pointcloud", "-o", "o.bag",
+                                    "--model", "bilinear_skip"], 2, "no beam table"),
+    ("upsample-bag-model-of-another-sensor", ["upsample", "vlp16_bag", "-o", "o", "--model", "flash_small"], 2,
+     "trained for sensor kitti-tulip"),
+    ("evaluate-capture-model-of-another-sensor", ["evaluate", "--model", "flash_small", "--data", "os64.pcap",
+                                                 "--out", "e"], 2, "trained for sensor kitti-tulip"),
+    ("evaluate-truncated-capture", ["evaluate", "--model", "bilinear_skip", "--data", "truncated.pcap", "--out",
+                                    "e"], 2, "truncated"),
+    ("prepare-truncated-capture", ["prepare", "truncated.pcap", "--out", "p"], 2, "truncated"),
+    ("figure-rotation-not-there", ["figure", "vlp16.pcap", "--rotation", "3", "--model", "bilinear_skip", "--out",
+                                   "f.png"], 2, "1 complete rotation(s)"),
+    ("stream-unknown-sensor", ["stream", "--pcap", "vlp16.pcap", "--sensor", "banana", "--mcap", "s.mcap"], 2,
+     "--sensor banana"),
+    ("stream-truncated-pcap", ["stream", "--pcap", "truncated.pcap", "--mcap", "s.mcap"], 2, "truncated"),
+    ("stream-no-output", ["stream", "--pcap", "vlp16.pcap"], 2, "--mcap"),
+    ("stream-existing-mcap", ["stream", "--pcap", "vlp16.pcap", "--mcap", "earlier.mcap"], 2, "earlier.mcap"),
+    ("stream-ouster-without-metadata", ["stream", "--pcap", "os64_no_metadata/capture.pcap", "--mcap", "s.mcap"],
+     2, "metadata"),
+]
+
+
+@pytest.mark.parametrize("argv, code, needle", [c[1:] for c in SENSOR_CASES], ids=[c[0] for c in SENSOR_CASES])
+def test_bad_sensor_command_line(sensor_workspace, capsys, argv, code, needle):
+    before = snapshot(sensor_workspace)
+    rc, out, err = run_cli(argv, capsys)
+    assert rc == code, (rc, out, err)
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if not line.startswith("stream: ")]
+    assert len(lines) == 1, err
+    assert lines[0].startswith("error: ") and needle in lines[0], lines[0]
+    assert snapshot(sensor_workspace) == before

@@ -12,8 +12,9 @@ from flashsr.train.checkpoint import read_meta
 
 @pytest.mark.parametrize("name", sorted(shipped_models()))
 def test_shipped_weights_are_flashsr_checkpoints_of_their_name(name):
-    meta = read_meta(weights_path(name))
-    assert meta["model"] == name and meta["factor"] == 4 and meta["sensor"]["name"] == "kitti-tulip"
+    meta, entry = read_meta(weights_path(name)), shipped_models()[name]
+    assert meta["model"] == entry.get("model", name) and meta["factor"] == 4
+    assert meta["sensor"]["name"] == entry.get("sensor", "kitti-tulip")
 
 
 def _beats_every_baseline(summary: dict, model: str) -> None:

@@ -148,7 +148,7 @@ def test_mc_dropout_and_custom_bins(two_scans, small_sensor, tmp_path):
     torch.manual_seed(0)
     out, ckpt = tmp_path / "mc", tmp_path / "lidarsr_tiny.safetensors"
     save_weights(ckpt, create_model("lidarsr_tiny"), {"model": "lidarsr_tiny", "model_kwargs": {},
-                                                      "sensor": get_sensor().to_dict(), "factor": 4})
+                                                      "sensor": get_sensor(small_sensor).to_dict(), "factor": 4})
     assert main(["evaluate", "--model", str(ckpt), "--data", str(two_scans), "--limit", "1",
                  "--sensor", str(small_sensor), "--mc-samples", "2", "--protocol", "valid",
                  "--bins", "close:0:10", "mid:10:40", "--out", str(out)]) == 0
@@ -163,7 +163,7 @@ def test_mc_dropout_and_custom_bins(two_scans, small_sensor, tmp_path):
 @pytest.mark.parametrize("extra, code, message", [
     ([], 2, "give --model"),
     (["--model", "no_such_model"], 2, "neither a checkpoint file nor a model name"),
-    (["--model", "bicubic", "--mc-samples", "2"], 1, "no dropout layer"),
+    (["--model", "bicubic", "--mc-samples", "2"], 2, "no dropout layer"),
     (["--model", "bicubic", "--bins", "far:60:30"], 2, "edges"),
 ])
 def test_errors_are_clear(two_scans, tmp_path, capsys, extra, code, message):
@@ -191,3 +191,29 @@ def test_table_marks_undefined_and_nan():
     table = table_markdown(summary)
     assert "| smooth (< 2%) | 3 (100.0%) | 0.5000 |" in table and "| edge (> 10%) | 0 (0.0%) | n/a |" in table
     assert "histogram (too many pixels to keep): `m` smooth" in table
+
+
+def test_mae_is_taken_on_the_raw_prediction_of_a_learned_model(tmp_path):
+    """score() takes the MAE on the model's raw prediction; clipping it or copying the measured rows back first
+    (what Upsampler.finish does for point clouds) lowers the MAE of a learned model. Interpolations reproduce the
+    measured rows, so only a learned model tells the two apart."""
+    import numpy as np
+
+    from flashsr.evaluate import scan_frames, score
+    from flashsr.infer import Upsampler
+    from flashsr.metrics import DEFAULT_BINS, evaluate_frame
+    from flashsr.projection import downsample
+
+    sensor = get_sensor("kitti-tulip")
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(3, 60, (sensor.beams, sensor.width)).astype(np.float32)
+    np.save(tmp_path / "frame.npy", gt)
+    up = Upsampler.from_name("flash_tiny", random_weights=True)
+    (_, _, _, metrics), = score({"m": up}, scan_frames([tmp_path / "frame.npy"], tmp_path, sensor), sensor,
+                                ("tulip",), device="cpu", mc_samples=0, voxel_size=0.1, bins=DEFAULT_BINS)
+    gt_t = torch.from_numpy(gt)
+    low = downsample(gt_t, 4)[None]
+    raw, _ = up.predict_raw(low)
+    finished = torch.from_numpy(up.finish(low.numpy(), raw).range)
+    assert metrics["mae"] == pytest.approx(evaluate_frame(raw[0], gt_t, sensor, "tulip", 4)["mae"], rel=1e-6)
+    assert evaluate_frame(finished[0], gt_t, sensor, "tulip", 4)["mae"] < 0.9 * metrics["mae"]  # tells them apart

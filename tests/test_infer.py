@@ -147,3 +147,34 @@ def test_native_azimuth_resolution_gives_about_four_times_the_points(real_data):
     out = up.upsample(pts, drop_beams=4)
     assert 3.4 < len(out) / len(kept) < 4.5
     assert np.array_equal(out[: len(kept)], kept)  # the measured points come first, bit-exactly
+
+
+class _CoinFlip(torch.nn.Module):
+    """Each predicted network-space pixel is 0 or twice the input row above it (inverted dropout, p=0.5): the mean
+    of the samples in metres and the metres of their mean in network space differ a lot (Jensen)."""
+
+    def __init__(self):
+        super().__init__()
+        self.drop = torch.nn.Dropout(0.5)
+
+    def forward(self, x):
+        return self.drop(x.repeat_interleave(4, dim=2))
+
+
+def test_mc_dropout_mean_and_std_are_taken_in_metres():
+    from flashsr.models.mc_dropout import mc_filter, mc_predict
+    from flashsr.projection import from_network, to_network
+
+    sensor = {"name": "s", "beams": 16, "width": 32, "fov_up_deg": 2.0, "fov_down_deg": -24.8}
+    up = Upsampler(_CoinFlip(), sensor=sensor, factor=4)
+    low = torch.linspace(5, 60, 4 * 32).reshape(1, 4, 32)
+    torch.manual_seed(1)
+    pred, std = up.predict_raw(low, mc_samples=12, max_rel_std=0.5)
+    x = to_network(low)[:, None]
+    torch.manual_seed(1)
+    mean_m, std_m = mc_predict(up.model, x, samples=12, batch=8, transform=from_network)
+    torch.manual_seed(1)
+    mean_n, std_n = mc_predict(up.model, x, samples=12, batch=8)
+    assert torch.allclose(std, std_m[:, 0]) and torch.allclose(pred, mc_filter(mean_m, std_m, 0.5)[:, 0])
+    assert not torch.allclose(mean_m, from_network(mean_n), rtol=0.05)  # the two spaces really differ here
+

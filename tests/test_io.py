@@ -68,7 +68,7 @@ def test_nuscenes_pcd_bin(real_data, tmp_path):
 
 def test_velodyne_bin_needs_columns_hint(real_data):
     f = real_data / "velodyne-hdl32e" / "hdl32e_frame0.bin"
-    with pytest.raises(ScanFileError, match="pass columns=5"):
+    with pytest.raises(ScanFileError, match="pass --columns 5"):
         read_scan(f)
     assert read_scan(f, columns=5).shape == (44257, 5)
 

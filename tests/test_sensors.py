@@ -53,3 +53,14 @@ def test_sensors_cli(capsys):
     assert main(["sensors"]) == 0
     out = capsys.readouterr().out
     assert all(name in out for name in REQUIRED)
+
+
+def test_high_res_is_the_inverse_of_low_res():
+    for name in ("vlp16", "os1-64", "hdl64e-kitti"):  # uniform, row 0 top, per-laser table with heights
+        sensor = get_sensor(name)
+        for offset in (0, 1):
+            dense = sensor.high_res(4, offset)
+            assert dense.beams == 4 * sensor.beams and dense.row0 == sensor.row0
+            low = dense.low_res(4, offset)
+            assert np.allclose(low.row_elevations_deg(), sensor.row_elevations_deg())
+            assert np.allclose(low.row_heights_m(), sensor.row_heights_m())

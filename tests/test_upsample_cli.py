@@ -1,4 +1,5 @@
-"""``flashsr upsample``: folders mirrored, corrupt files skipped and reported, inputs never overwritten."""
+"""``flashsr upsample``: folders mirrored, corrupt files skipped and reported, inputs never overwritten, finished
+outputs kept on a rerun (resume)."""
 import hashlib
 import shutil
 
@@ -38,9 +39,11 @@ def test_folder_with_corrupt_files(scans, tmp_path, capsys):
     out = tmp_path / "out"
     rc = main(["upsample", str(scans), "-o", str(out), "--model", "bicubic", "--drop-beams", "4", "--batch", "2"])
     assert rc == 1
-    err = capsys.readouterr().err
+    captured = capsys.readouterr()
     for name in ("truncated.bin", "empty.bin", "nan.bin"):
-        assert f"skipped {scans / name}" in err
+        assert f"skipped {scans / name}" in captured.out  # one line per file on stdout, one error line on stderr
+    assert "written 2, skipped 0 existing, failed 3" in captured.out
+    assert captured.err.splitlines() == ["error: 3 of 5 scan(s) failed (listed above); the others were written"]
     assert _hashes(scans) == before
     written = sorted(p.relative_to(out) for p in out.rglob("*.bin"))
     assert [str(p) for p in written] == [f"{DRIVE}/kitti_raw_seqA_000000000{i}.bin" for i in range(2)]
@@ -60,10 +63,12 @@ def test_refuses_to_overwrite_inputs_or_outputs(scans, tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["upsample", str(good), "-o", str(out), "--model", "nearest", "--drop-beams", "4"]) == 0
     first = _hashes(out)
-    assert main(["upsample", str(good), "-o", str(out), "--model", "nearest", "--drop-beams", "4"]) == 2
-    assert "--overwrite" in capsys.readouterr().err and _hashes(out) == first
+    capsys.readouterr()
+    assert main(["upsample", str(good), "-o", str(out), "--model", "nearest", "--drop-beams", "4"]) == 0
+    assert "written 0, skipped 1 existing, failed 0" in capsys.readouterr().out and _hashes(out) == first
     assert main(["upsample", str(good), "-o", str(out), "--model", "nearest", "--drop-beams", "4",
                  "--overwrite"]) == 0
+    assert "written 1, skipped 0 existing, failed 0" in capsys.readouterr().out
     assert _hashes(scans) == before
 
 

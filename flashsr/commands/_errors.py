@@ -1,23 +1,21 @@
-"""Error reporting shared by the data verbs (``project``, ``prepare``, ``split``).
-
-Every verb reports a problem as one line ``error: ...`` on stderr, never a traceback, with the exit code saying
-what happened: 2 when the command was refused before it wrote anything (a missing or unusable input, a bad
-sensor, an output that exists or is not what the option needs), 1 when the work itself failed (corrupt scans
-among many, a failed write).
+"""Argument checks shared by the verbs: each raises :class:`~flashsr.errors.UsageError` (exit 2, nothing written)
+with one line naming the option or file and what to do; ``flashsr.cli.main`` prints it (see :mod:`flashsr.errors`).
+Verbs validate every argument with these first, then compute.
 """
 from __future__ import annotations
 
-import sys
+import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from flashsr.errors import UsageError, WorkError  # noqa: F401 - the verbs import both from here
 from flashsr.io import SCAN_SUFFIXES, is_scan_file
 from flashsr.sensors import SENSORS, Sensor, get_sensor
 
+if TYPE_CHECKING:
+    from flashsr.infer import Upsampler
+
 SCAN_FORMATS = ", ".join(SCAN_SUFFIXES[:1] + (".pcd.bin",) + SCAN_SUFFIXES[1:])
-
-
-class UsageError(Exception):
-    """A refused command (exit 2); nothing was written. The message is the one line to print."""
 
 
 def first_line(e: BaseException) -> str:
@@ -27,10 +25,9 @@ def first_line(e: BaseException) -> str:
     return text.splitlines()[0] if text else type(e).__name__
 
 
-def report(message: str, code: int) -> int:
-    """Print ``error: message`` (one line) on stderr and return ``code``."""
-    print(f"error: {' '.join(str(message).split())}", file=sys.stderr)
-    return code
+def one_line(message: object) -> str:
+    """``message`` with its whitespace (newlines included) collapsed: what ``error: ...`` prints."""
+    return " ".join(str(message).split())
 
 
 def load_sensor(spec: str) -> Sensor:
@@ -73,16 +70,72 @@ def check_input(path: Path, *, folder: bool) -> None:
 
 
 def check_out_dir(out: Path) -> None:
-    """Refuse an ``--out`` folder that exists as a file (or under a file)."""
+    """Refuse an ``--out`` folder that exists as a file, lies under a file or in a folder this user cannot write."""
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a folder")
+    _check_parents("--out", out)
+
+
+def _check_parents(option: str, out: Path) -> None:
+    """Refuse an output whose nearest existing parent is a file, or a folder this user cannot write."""
     for parent in out.parents:
         if parent.exists():
             if not parent.is_dir():
-                raise UsageError(f"--out {out}: {parent} is not a folder")
+                raise UsageError(f"{option} {out}: {parent} is not a folder")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise UsageError(f"{option} {out}: {parent} is not writable")
             break
+
+
+def check_results_dir(out: Path, names: tuple[str, ...], overwrite: bool) -> None:
+    """Refuse an ``--out`` folder that is a file, or that holds earlier results (any of ``names``) without
+    ``--overwrite``."""
+    check_out_dir(out)
+    earlier = [name for name in names if (out / name).exists()]
+    if earlier and not overwrite:
+        raise UsageError(f"--out {out}: holds earlier results ({', '.join(earlier)}); pass --overwrite to replace "
+                         "them, or choose another folder")
+
+
+def check_out_file(option: str, out: Path, overwrite: bool = True) -> None:
+    """Refuse an output file that is a folder, lies under a file, or exists without ``overwrite``."""
+    if out.is_dir():
+        raise UsageError(f"{option} {out}: is a folder; give a file name")
+    if out.exists() and not overwrite:
+        raise UsageError(f"{option} {out}: exists; pass --overwrite to replace it")
+    _check_parents(option, out)
 
 
 def check_columns(columns: int | None) -> None:
     if columns is not None and columns < 3:
         raise UsageError(f"--columns must be >= 3 (x, y, z first), got {columns}")
+
+
+def check_at_least(option: str, value: float | None, low: float, *, strict: bool = False) -> None:
+    """Refuse ``value`` below ``low`` (``strict``: also equal to it); None passes (an unset option)."""
+    if value is not None and (value <= low if strict else value < low):
+        raise UsageError(f"{option} must be {'>' if strict else '>='} {low:g}, got {value:g}")
+
+
+def check_device(spec: str) -> str:
+    """``--device``: ``cpu``, ``cuda`` or ``cuda:N`` that exists on this machine (returned as given)."""
+    from flashsr.bench import parse_device
+
+    try:
+        parse_device(spec)
+    except ValueError as e:
+        raise UsageError(f"--device {spec}: {e}") from None
+    return spec
+
+
+
+def load_upsampler(spec: str, **kwargs) -> "Upsampler":
+    """:meth:`flashsr.infer.Upsampler.load` with every problem (no such file or model, not a checkpoint, an
+    untrained registry model, a sensor the checkpoint was not trained for) as a :class:`UsageError` naming
+    ``--model``."""
+    from flashsr.infer import Upsampler
+
+    try:
+        return Upsampler.load(spec, **kwargs)
+    except (ValueError, KeyError, OSError, TypeError) as e:
+        raise UsageError(f"--model {spec}: {first_line(e)}") from None

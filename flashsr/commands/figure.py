@@ -4,27 +4,34 @@ The models see rows ``offset::factor`` of the scan's range image (as ``flashsr e
 with the ground truth, their error maps, their MC-dropout std (``--mc-samples``, models with dropout only) and
 top-down views of the clouds; each title carries the frame's metrics under ``--protocol`` and the median |error|
 by surface class (:mod:`flashsr.surface`, the same under both protocols), the numbers ``flashsr evaluate`` gives
-for this frame. Needs matplotlib (``pip install 'flashsr[viz]'``).
+for this frame. Needs matplotlib (``pip install 'flashsr[viz]'``). Every option, the output's format included, is
+checked before any model runs.
 """
 from __future__ import annotations
 
 import argparse
-import sys
+import itertools
 from pathlib import Path
 
 import torch
 
+from flashsr.commands._errors import (UsageError, check_at_least, check_columns, check_device, check_input,
+                                      check_out_file, first_line, load_sensor)
 from flashsr.data.dataset import load_range_image
 from flashsr.evaluate import load_upsamplers, predict
 from flashsr.io import same_file
 from flashsr.metrics import PROTOCOLS, evaluate_frame
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.projection import downsample
+from flashsr.sources import CaptureError, is_capture, open_capture, rotation_image
 from flashsr.surface import format_medians, surface_classes, surface_stats
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scan", type=Path, help="a high-res scan (.bin, .pcd.bin, .pcd, .ply, .npy range image)")
+    p.add_argument("scan", type=Path, help="a high-res scan (.bin, .pcd.bin, .pcd, .ply, .npy range image) or a "
+                                           "sensor capture (.pcap: one rotation, on the capture's own sensor)")
+    p.add_argument("--rotation", type=int, default=0, metavar="K",
+                   help="capture input: the K-th complete rotation (default 0)")
     p.add_argument("--model", nargs="+", required=True, metavar="MODEL",
                    help="checkpoints (.safetensors, official .pth) or registry names, drawn in this order")
     p.add_argument("--out", required=True, type=Path, help="output figure; format from the suffix (.png, .pdf, .svg)")
@@ -37,32 +44,63 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-range", type=float, default=80.0, help="range of the colour map, metres")
     p.add_argument("--error-max", type=float, default=2.0, help="top of the error colour map, metres")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
+    p.add_argument("--columns", type=int, default=None,
+                   help="float32 values per point in a raw .bin scan (default 4; 5 for VLP-16/Ouster/nuScenes files)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
 
 
-def run(args: argparse.Namespace) -> int:
+def _check_options(args: argparse.Namespace) -> None:
+    """Refuse bad options before any model runs (:class:`UsageError`)."""
     try:
-        import matplotlib  # noqa: F401
+        import matplotlib.figure
     except ImportError:
-        print("flashsr figure: error: needs matplotlib: pip install 'flashsr[viz]'", file=sys.stderr)
-        return 2
+        raise UsageError("flashsr figure needs matplotlib: pip install 'flashsr[viz]'") from None
+    if same_file(args.out, args.scan):
+        raise UsageError(f"--out {args.out} is the input scan; refusing to overwrite it")
+    check_out_file("--out", args.out, args.overwrite)
+    formats = matplotlib.figure.Figure().canvas.get_supported_filetypes()
+    if args.out.suffix.lstrip(".").lower() not in formats:
+        raise UsageError(f"--out {args.out}: unknown figure format {args.out.suffix or '(none)'!r}; use .png, .pdf, "
+                         ".svg (or " + ", ".join(f".{f}" for f in sorted(formats) if f not in ("png", "pdf", "svg"))
+                         + ")")
+    if not is_capture(args.scan):
+        check_input(args.scan, folder=False)
+    check_at_least("--rotation", args.rotation, 0)
+    check_at_least("--mc-samples", args.mc_samples, 0)
+    check_at_least("--bev", args.bev, 0)
+    check_at_least("--max-range", args.max_range, 0, strict=True)
+    check_at_least("--error-max", args.error_max, 0, strict=True)
+    check_columns(args.columns)
+    check_device(args.device)
+
+
+def run(args: argparse.Namespace) -> int:
+    _check_options(args)
     from flashsr.viz import Panel, comparison_figure
 
-    if same_file(args.out, args.scan):
-        print(f"flashsr figure: error: {args.out} is the input scan; refusing to overwrite it", file=sys.stderr)
-        return 2
-    if args.out.exists() and not args.overwrite:
-        print(f"flashsr figure: error: {args.out} exists; pass --overwrite to replace it", file=sys.stderr)
-        return 2
+    rotation = None
+    if is_capture(args.scan):  # the capture says its sensor; --sensor only names a Velodyne model it does not say
+        try:
+            capture = open_capture(args.scan, sensor=args.sensor)
+            rotation = next(itertools.islice(capture, args.rotation, None), None)
+        except CaptureError as e:
+            raise UsageError(first_line(e)) from None
+        if rotation is None:
+            raise UsageError(f"--rotation {args.rotation}: {args.scan} has {capture.rotations_total} complete "
+                             "rotation(s)")
+        sensor = capture.sensor
+    else:
+        sensor = load_sensor(args.sensor) if args.sensor else None
+    upsamplers, sensor = load_upsamplers(list(dict.fromkeys(args.model)), args.device, sensor)
+    placements = {(u.factor, u.offset) for u in upsamplers.values()}
+    if len(placements) > 1:
+        raise UsageError(f"the models keep different input rows (factor, offset) {sorted(placements)}")
     try:
-        upsamplers, sensor = load_upsamplers(list(dict.fromkeys(args.model)), args.device, args.sensor)
-        placements = {(u.factor, u.offset) for u in upsamplers.values()}
-        if len(placements) > 1:
-            raise ValueError(f"the models keep different input rows (factor, offset) {sorted(placements)}")
-        gt = torch.from_numpy(load_range_image(args.scan, sensor)).to(args.device)
-    except (ValueError, KeyError, OSError) as e:
-        print(f"flashsr figure: error: {e}", file=sys.stderr)
-        return 2
+        gt = torch.from_numpy(rotation_image(rotation, sensor) if rotation is not None else
+                              load_range_image(args.scan, sensor, columns=args.columns, check_fov=True))
+    except (ValueError, OSError) as e:  # ScanFileError names the file and the problem
+        raise UsageError(first_line(e)) from None
+    gt = gt.to(args.device)
     (factor, offset), = placements
     panels = []
     classes = surface_classes(gt, factor, offset)

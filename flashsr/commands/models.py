@@ -3,6 +3,7 @@ were trained on and their measured scores on the real KITTI scans."""
 import argparse
 import fnmatch
 
+from flashsr.errors import UsageError
 from flashsr.models import create_model, list_models
 from flashsr.models.pretrained import default_model, shipped_models
 
@@ -14,7 +15,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    for name in list_models(args.pattern):
+    names = list_models(args.pattern)
+    if not names:
+        raise UsageError(f"no registered model matches {args.pattern!r}; `flashsr models` lists them all")
+    for name in names:
         n = sum(p.numel() for p in create_model(name).parameters())
         shipped = "  [shipped weights]" if name in shipped_models() else ""
         print(f"{name:24s} {n:>12,d} parameters{shipped}")

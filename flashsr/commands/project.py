@@ -2,12 +2,12 @@
 
 Exit codes: 0 written; 2 refused, nothing written (missing or unreadable scan, not a scan file, bad sensor, an
 output that exists without ``--overwrite``, is the input or is a folder); 1 the write failed. Errors are one line
-on stderr.
+on stderr (:mod:`flashsr.errors`).
 """
 import argparse
 from pathlib import Path
 
-from flashsr.commands._errors import UsageError, check_columns, check_input, first_line, load_sensor, report
+from flashsr.commands._errors import UsageError, WorkError, check_columns, check_input, first_line, load_sensor
 from flashsr.data.dataset import load_range_image
 from flashsr.io import atomic_write, same_file
 from flashsr.sensors import DEFAULT_SENSOR
@@ -24,13 +24,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        return _run(args)
-    except UsageError as e:
-        return report(str(e), 2)
-
-
-def _run(args: argparse.Namespace) -> int:
     scan, out = Path(args.scan), Path(args.out)
     check_input(scan, folder=False)
     if same_file(out, scan):
@@ -63,6 +56,6 @@ def _run(args: argparse.Namespace) -> int:
             with atomic_write(out, overwrite=args.overwrite) as f:
                 np.save(f, image)
     except OSError as e:
-        return report(f"{out}: cannot write ({e.strerror or first_line(e)})", 1)
+        raise WorkError(f"{out}: cannot write ({e.strerror or first_line(e)})") from None
     print(f"{out}: {image.shape[0]} x {image.shape[1]}, {(image > 0).mean():.1%} pixels filled")
     return 0

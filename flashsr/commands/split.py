@@ -7,7 +7,7 @@ write failed. Errors are one line on stderr.
 import argparse
 from pathlib import Path
 
-from flashsr.commands._errors import UsageError, check_input, check_out_dir, first_line, report
+from flashsr.commands._errors import UsageError, WorkError, check_input, check_results_dir, first_line
 from flashsr.data.split import SPLIT_FILES, split_dataset
 
 
@@ -22,20 +22,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     root, out = Path(args.data_root), Path(args.out)
+    check_input(root, folder=True)
+    if not root.is_dir():
+        raise UsageError(f"{root}: is a file; give the dataset folder (frames are split by drive/sequence)")
+    check_results_dir(out, SPLIT_FILES, args.overwrite)
     try:
-        check_input(root, folder=True)
-        if not root.is_dir():
-            raise UsageError(f"{root}: is a file; give the dataset folder (frames are split by drive/sequence)")
-        check_out_dir(out)
-        earlier = [name for name in SPLIT_FILES if (out / name).exists()]
-        if earlier and not args.overwrite:
-            raise UsageError(f"--out {out}: holds an earlier split ({', '.join(earlier)}); pass --overwrite to "
-                             "replace it")
         groups = split_dataset(root, out, seed=args.seed, fractions=tuple(args.fractions), overwrite=args.overwrite)
-    except (UsageError, ValueError, FileExistsError) as e:
-        return report(first_line(e), 2)
+    except (ValueError, FileExistsError) as e:  # bad fractions, too few drives, no scans: found before writing
+        raise UsageError(first_line(e)) from None
     except OSError as e:
-        return report(f"writing the split to {out} failed: {first_line(e)}", 1)
+        raise WorkError(f"writing the split to {out} failed: {first_line(e)}") from None
     for name, g in groups.items():
         print(f"{name}: {len(g)} group(s): {', '.join(g)}")
     return 0

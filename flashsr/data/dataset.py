@@ -14,15 +14,17 @@ from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from flashsr.io import ScanFileError, read_range_image, read_scan, scan_suffix
-from flashsr.projection import check_encoding, clip_range, downsample, project, to_network
+from flashsr.projection import check_encoding, check_sensor_fit, clip_range, downsample, project, to_network
 from flashsr.sensors import Sensor
 
 
-def load_range_image(path: "str | Path", sensor: Sensor, *, columns: int | None = None) -> np.ndarray:
+def load_range_image(path: "str | Path", sensor: Sensor, *, columns: int | None = None,
+                     check_fov: bool = False) -> np.ndarray:
     """A frame as an ``(H, W)`` float32 range image in metres for ``sensor``.
 
     Scan files are projected with :func:`flashsr.projection.project`; a ``.npy`` range image (from
     ``flashsr prepare`` or a destaggered Ouster image) is read as is and must match the sensor's shape.
+    ``check_fov``: refuse a scan of another sensor (:func:`flashsr.projection.check_sensor_fit`).
     """
     path = Path(path)
     if scan_suffix(path) == ".npy":
@@ -34,7 +36,10 @@ def load_range_image(path: "str | Path", sensor: Sensor, *, columns: int | None 
         if arr is not None and (arr.ndim == 2 and arr.shape[1] > 16 or arr.ndim == 3):
             raise ScanFileError(path, f"range image of shape {arr.shape} does not match sensor {sensor.name!r} "
                                       f"({sensor.beams}, {sensor.width})")
-    return project(read_scan(path, columns=columns), sensor).range
+    points = read_scan(path, columns=columns)
+    if check_fov:
+        check_sensor_fit(points, sensor, path)
+    return project(points, sensor).range
 
 
 def default_cache_dir() -> Path:
@@ -130,8 +135,10 @@ class RangePairDataset(Dataset):
 
     Item ``i`` is ``(low, high)``: ``high`` is ``(1, H, W)`` float32 network-space ranges of frame ``i``
     (``encoding``, :func:`flashsr.projection.to_network`: ``log1p(r / 80)`` by default; pixels outside
-    ``range_window`` metres set to 0, empty), ``low`` is ``(1, H / factor, W)`` rows ``offset::factor``
-    of it (plus noise on its measured pixels with ``augment.input_noise_m``). With ``augment``, each item draws
+    ``range_window`` metres set to 0, empty, unless ``window_target=False``), ``low`` is ``(1, H / factor, W)``
+    rows ``offset::factor`` of it, always windowed (plus noise on its measured pixels with
+    ``augment.input_noise_m``). ``window_target=False`` is the evaluation protocol's ground truth (validation):
+    the model sees what it sees in training, the target is the scan as measured. With ``augment``, each item draws
     its augmentation from a generator seeded by ``(seed, epoch, i)``, so a run is reproducible and resumable
     (call :meth:`set_epoch`). ``cache``: ``False``/``"none"`` projects every frame on every read; ``True``/
     ``"memory"`` keeps each frame's windowed image in memory after its first read (use with ``num_workers=0``,
@@ -143,7 +150,7 @@ class RangePairDataset(Dataset):
     def __init__(self, files: Sequence["str | Path"], sensor: Sensor, *, factor: int = 4, offset: int = 0,
                  augment: Augment | None = None, range_window: tuple[float, float] | None = None,
                  seed: int = 0, columns: int | None = None, cache: "bool | str" = False, encoding: str = "log",
-                 cache_dir: "str | Path | None" = None):
+                 cache_dir: "str | Path | None" = None, window_target: bool = True):
         if not files:
             raise ValueError("RangePairDataset needs at least one file")
         if sensor.beams % factor:
@@ -151,6 +158,7 @@ class RangePairDataset(Dataset):
         self.files = [Path(f) for f in files]
         self.sensor, self.factor, self.offset = sensor, factor, offset
         self.augment, self.range_window, self.seed, self.columns = augment, range_window, seed, columns
+        self.window_target = window_target
         self.encoding = check_encoding(encoding)
         self.epoch = 0
         mode = {False: "none", True: "memory"}.get(cache, cache)
@@ -166,27 +174,33 @@ class RangePairDataset(Dataset):
     def __len__(self) -> int:
         return len(self.files)
 
-    def range_image(self, i: int) -> np.ndarray:
-        """Frame ``i`` in metres, ``(H, W)``, windowed but not augmented."""
+    def measured_image(self, i: int) -> np.ndarray:
+        """Frame ``i`` in metres, ``(H, W)``, as measured: neither windowed nor augmented."""
         if self._cache is not None and i in self._cache:
             return self._cache[i]
         if self._stack is not None:
             image = np.array(self._stack[i])  # a private copy out of the shared map
         else:
             image = load_range_image(self.files[i], self.sensor, columns=self.columns)
-        if self.range_window is not None:
-            image = clip_range(image, *self.range_window)
         if self._cache is not None:
             self._cache[i] = image
         return image
 
+    def _window(self, image: np.ndarray) -> np.ndarray:
+        return image if self.range_window is None else clip_range(image, *self.range_window)
+
+    def range_image(self, i: int) -> np.ndarray:
+        """Frame ``i`` in metres, ``(H, W)``, windowed but not augmented."""
+        return self._window(self.measured_image(i))
+
     def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
-        image = self.range_image(i)
+        image = self.measured_image(i)
         if self.augment is not None:
             rng = np.random.default_rng([self.seed, self.epoch, i])
             image = self.augment(image, rng)
-            low_m = self.augment.noise(downsample(image, self.factor, self.offset), rng)
+            low_m = self.augment.noise(self._window(downsample(image, self.factor, self.offset)), rng)
         else:
-            low_m = downsample(image, self.factor, self.offset)
+            low_m = self._window(downsample(image, self.factor, self.offset))
+        high = self._window(image) if self.window_target else image
         return (torch.from_numpy(to_network(low_m, self.encoding))[None],
-                torch.from_numpy(to_network(image, self.encoding))[None])
+                torch.from_numpy(to_network(np.ascontiguousarray(high), self.encoding))[None])

@@ -6,6 +6,7 @@ import json
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -14,6 +15,9 @@ from flashsr.data.dataset import load_range_image
 from flashsr.data.layouts import find_scans, group_of
 from flashsr.io import atomic_write, is_scan_file, write_text_atomic
 from flashsr.sensors import Sensor
+
+if TYPE_CHECKING:
+    from flashsr.sources import Capture
 
 
 class PrepareRefused(ValueError):
@@ -63,17 +67,7 @@ def prepare(input_dir: "str | Path", out_dir: "str | Path", sensor: Sensor, *, c
     scans = find_scans(input_dir)
     if not scans:
         raise PrepareRefused(f"{input_dir}: no scan files found")
-    meta_path = out_dir / "prepare.json"
-    meta = {"input": str(input_dir.resolve()), "sensor": sensor.to_dict(), "columns": columns}
-    if meta_path.is_file():
-        try:
-            old = json.loads(meta_path.read_text())
-        except (ValueError, UnicodeDecodeError) as e:
-            raise PrepareRefused(f"{meta_path}: not readable ({e}); use a new --out folder") from None
-        if not isinstance(old, dict) or old.get("sensor") != meta["sensor"] or old.get("columns") != columns:
-            raise PrepareRefused(f"{out_dir} was prepared with another sensor/columns; use a new --out folder")
-    else:
-        write_text_atomic(meta_path, json.dumps(meta, indent=2))
+    _claim(out_dir, {"input": str(input_dir.resolve()), "sensor": sensor.to_dict(), "columns": columns})
     inputs = {s.resolve() for s in scans}
     targets = prepared_paths(scans, out_dir)
     claimed: dict[Path, Path] = {}
@@ -95,11 +89,58 @@ def prepare(input_dir: "str | Path", out_dir: "str | Path", sensor: Sensor, *, c
         except (ValueError, OSError) as e:
             report.failed[str(scan)] = str(e)
             continue
-        buf = _io.BytesIO()
-        np.save(buf, image.astype(np.float32))
-        with atomic_write(target) as f:
-            f.write(buf.getvalue())
+        _save(target, image)
         report.written.append(str(target))
+    return _report(out_dir, report)
+
+
+def prepare_capture(capture: "Capture", out_dir: "str | Path", *, progress: bool = True) -> PrepareReport:
+    """Every complete rotation of a sensor capture to ``out_dir/<capture stem>/<index>.npy``: its range image on
+    the capture's own sensor (:func:`flashsr.sources.rotation_image`; Ouster: the destaggered image). Resumable
+    and refused on a folder prepared with another sensor, as :func:`prepare`."""
+    from flashsr.io import output_name
+    from flashsr.sources import rotation_image
+
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise PrepareRefused(f"{out_dir}: exists and is not a folder")
+    _claim(out_dir, {"input": str(capture.path.resolve()), "sensor": capture.sensor.to_dict(), "columns": None})
+    group = out_dir / output_name(capture.path, "")
+    report = PrepareReport()
+    for rot in tqdm(capture, desc="prepare", unit="rotation", disable=not progress):
+        target = group / f"{rot.index:06d}.npy"
+        if target.exists():
+            report.skipped_existing.append(str(target))
+            continue
+        _save(target, rotation_image(rot))
+        report.written.append(str(target))
+    return _report(out_dir, report)
+
+
+def _claim(out_dir: Path, meta: dict) -> None:
+    """Record ``meta`` (input, sensor, columns) in ``out_dir/prepare.json``, or refuse a folder prepared with
+    another sensor/columns."""
+    meta_path = out_dir / "prepare.json"
+    if meta_path.is_file():
+        try:
+            old = json.loads(meta_path.read_text())
+        except (ValueError, UnicodeDecodeError) as e:
+            raise PrepareRefused(f"{meta_path}: not readable ({e}); use a new --out folder") from None
+        if not isinstance(old, dict) or old.get("sensor") != meta["sensor"] or old.get("columns") != meta["columns"]:
+            raise PrepareRefused(f"{out_dir} was prepared with another sensor/columns; use a new --out folder")
+    else:
+        write_text_atomic(meta_path, json.dumps(meta, indent=2))
+
+
+def _save(target: Path, image: np.ndarray) -> None:
+    """``image`` as float32 ``.npy`` at ``target``, atomically."""
+    buf = _io.BytesIO()
+    np.save(buf, image.astype(np.float32))
+    with atomic_write(target) as f:
+        f.write(buf.getvalue())
+
+
+def _report(out_dir: Path, report: PrepareReport) -> PrepareReport:
     write_text_atomic(out_dir / "prepare_report.json", json.dumps(
         {"written": len(report.written), "skipped_existing": len(report.skipped_existing), "failed": report.failed},
         indent=2))

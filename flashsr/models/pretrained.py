@@ -1,9 +1,10 @@
 """Shipped weights by name, as timm's ``pretrained=True``: ``create_model("flash_small", pretrained=True)``.
 
-The catalogue ``flashsr/weights/pretrained.json`` maps a registered model name to the flashsr checkpoint shipped
-for it (``NAME.safetensors`` beside it, which carries its own model kwargs, sensor, factor and encoding), with
-what it was trained on, the command that trained it, what training cost, and its scores on the real KITTI scans
-measured by ``benchmarks/score_shipped.py`` (which rewrites the ``scores`` entries; nothing there is typed in).
+The catalogue ``flashsr/weights/pretrained.json`` maps a shipped name (a registered model's, or a per-sensor one
+such as ``tulip_tiny_os1-128``) to the flashsr checkpoint shipped for it (``NAME.safetensors`` beside it, which
+carries its own model kwargs, sensor, factor and encoding), with what it was trained on, the command that trained
+it, what training cost, and its scores on real scans measured by ``benchmarks/score_models.py`` (KITTI) and
+``benchmarks/score_sensors.py`` (Ouster, VLP-16), which rewrite the ``scores`` entries: nothing there is typed in.
 ``default`` names the model ``flashsr demo`` and the docs use.
 """
 from __future__ import annotations
@@ -11,7 +12,10 @@ from __future__ import annotations
 import json
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from flashsr.sensors import Sensor
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 CATALOGUE = WEIGHTS_DIR / "pretrained.json"
@@ -19,7 +23,9 @@ CATALOGUE = WEIGHTS_DIR / "pretrained.json"
 
 @lru_cache(maxsize=1)
 def catalogue() -> dict[str, Any]:
-    """``{"default": name, "models": {name: {"file", "trained_on", "command", "cost", "scores", ...}}}``."""
+    """``{"default": name, "models": {name: {"file", "trained_on", "command", "cost", "scores", ...}}}``; an entry
+    whose name is not a registered model's (the per-sensor ``tulip_tiny_os1-128``) says its ``"model"`` and
+    ``"sensor"``."""
     return json.loads(CATALOGUE.read_text())
 
 
@@ -39,3 +45,20 @@ def weights_path(name: str) -> Path:
     if name not in models:
         raise KeyError(f"no shipped weights for {name!r}; shipped: {', '.join(sorted(models))}")
     return WEIGHTS_DIR / models[name]["file"]
+
+
+def shipped_for(sensor: "Sensor") -> list[str]:
+    """Shipped models trained for ``sensor``'s geometry (same beam count and vertical field of view within
+    :data:`flashsr.infer.FOV_TOLERANCE_DEG`): what to suggest when a model does not fit a scan."""
+    from flashsr.infer import check_trained_sensor
+    from flashsr.sensors import sensor_from_dict
+    from flashsr.train.checkpoint import read_meta
+
+    fits = []
+    for name in shipped_models():
+        try:
+            check_trained_sensor(sensor_from_dict(read_meta(weights_path(name))["sensor"]), sensor, name)
+        except ValueError:
+            continue
+        fits.append(name)
+    return fits

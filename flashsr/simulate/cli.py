@@ -6,14 +6,16 @@ and ``times.txt`` per sequence (one street scene each), plus ``DIR/simulation.js
 
 Re-running into the same folder resumes: with the same arguments (``simulation.json`` matches) frames already
 written completely are skipped and the rest written; with different arguments it refuses (exit 2) and writes
-nothing. Exit codes: 0 done, 2 refused.
+nothing. Every ``--set`` value is checked against its field's type before anything is written. Exit codes: 0
+done, 2 refused, 130 interrupted (finished frames are kept; rerun to resume).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import json
-import sys
+import types
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -61,11 +63,41 @@ def _configs(overrides: list[str], preset: str = "default") -> tuple[SceneConfig
         target = scene if key in {f.name for f in dataclasses.fields(scene)} else noise
         if key not in {f.name for f in dataclasses.fields(target)}:
             raise ValueError(f"unknown config key {key!r}; see SceneConfig and NoiseConfig in flashsr.simulate")
+        hint = typing.get_type_hints(type(target))[key]
+        if not _fits(value, hint):
+            raise ValueError(f"--set {item}: {key} must be {_type_name(hint)}, got {text!r}")
         if target is scene:
             scene = dataclasses.replace(scene, **{key: value})
         else:
             noise = dataclasses.replace(noise, **{key: value})
     return scene, noise
+
+
+def _fits(value: Any, hint: Any) -> bool:
+    """Whether a ``--set`` value (parsed YAML, lists as tuples) has the type of the config field's ``hint``."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits(value, a) for a in args)
+    if hint is type(None):
+        return value is None
+    if hint is bool or hint is str:
+        return isinstance(value, hint)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if origin is tuple and args:
+        if not isinstance(value, tuple):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_fits(v, args[0]) for v in value)
+        return len(value) == len(args) and all(map(_fits, value, args))
+    return True
+
+
+def _type_name(hint: Any) -> str:
+    """``float``, ``tuple[float, float]``, ...: how an error message names a field's type."""
+    return hint.__name__ if isinstance(hint, type) else str(hint)
 
 
 def _plain(value: Any) -> Any:
@@ -112,21 +144,23 @@ def _kitti_poses(poses: list[np.ndarray]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Simulate ``args.sequences`` x ``args.frames`` scans into ``args.out``; returns the exit code."""
+    from flashsr.commands._errors import UsageError, check_at_least, check_out_dir, load_sensor
+
     out = Path(args.out)
+    check_at_least("--frames", args.frames, 1)
+    check_at_least("--sequences", args.sequences, 1)
+    check_out_dir(out)
+    sensor = load_sensor(args.sensor)
     try:
-        if args.frames < 1 or args.sequences < 1:
-            raise ValueError("--frames and --sequences must be >= 1")
         scene_cfg, noise_cfg = _configs(args.set, getattr(args, "preset", "default"))
         wanted = manifest(args, scene_cfg, noise_cfg)
         _check_folder(out, wanted)
-    except (ValueError, KeyError, FileExistsError, TypeError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except (ValueError, FileExistsError) as e:
+        raise UsageError(str(e)) from None
     if not (out / "simulation.json").is_file():
         write_text_atomic(out / "simulation.json", json.dumps(wanted, indent=2) + "\n")
-    sensor = get_sensor(args.sensor)
     written = 0
-    with tqdm(total=args.sequences * args.frames, unit="scan", desc="simulate") as bar:
+    with tqdm(total=args.sequences * args.frames, unit="scan", desc="simulate", disable=None) as bar:
         for seq in range(args.sequences):
             root = out / "sequences" / f"{seq:02d}"
             paths = [(root / "velodyne" / f"{f:06d}.bin",

@@ -2,10 +2,9 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
-from flashsr.train.config import ConfigError, load_config
-from flashsr.train.loop import TrainingError, train
+from flashsr.train.config import load_config
+from flashsr.train.loop import train
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -19,11 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        summary = train(load_config(args.config, args.overrides), resume=args.resume)
-    except (ConfigError, TrainingError) as e:
-        print(f"flashsr train: error: {e}", file=sys.stderr)
-        return 2 if isinstance(e, ConfigError) else 1
+    """Train; a bad config (``ConfigError``) exits 2, a failed run (``TrainingError``) 1 (``flashsr.cli.main``)."""
+    summary = train(load_config(args.config, args.overrides), resume=args.resume)
     best = summary["best_mae"]
     print(f"done: {summary['epoch']} epochs, {summary['step']} steps, best val MAE "
           f"{best:.4f} m, weights in {summary['out_dir']}" if best < float("inf") else

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import difflib
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -19,10 +20,11 @@ from typing import Any, Literal
 
 import yaml
 
+from flashsr.errors import UsageError
 from flashsr.sensors import get_sensor
 
 
-class ConfigError(ValueError):
+class ConfigError(UsageError, ValueError):
     """An unknown key or a bad value in a training config; the message names the dotted key."""
 
 
@@ -162,8 +164,9 @@ class ScheduleConfig:
 class TrainConfig:
     """The run: length, precision, loss, validation and checkpoint policy.
 
-    ``epochs`` sets the schedule; ``max_steps`` (optional) stops earlier. ``amp`` (CUDA only; ignored with a
-    warning on CPU) autocasts to bf16 or fp16 (fp16 with a GradScaler). ``loss``: ``l1_log`` is L1 on
+    ``epochs`` sets the schedule; ``max_steps`` (optional) stops earlier. ``amp`` autocasts to bf16 (CUDA, and
+    CPUs, where it uses the AMX / AVX-512 bf16 units) or fp16 (CUDA only, with a GradScaler; float32 with a
+    warning on CPU); FLASH's frequency branch stays float32 either way. ``loss``: ``l1_log`` is L1 on
     ``log1p(r/80)`` (TULIP/FLASH; needs ``data.encoding: log``), ``l1_m`` L1 in metres (with ``data.encoding:
     linear`` LiDAR-SR's L1 on ``r/100``, times 100); ``mask_empty`` averages over non-empty target pixels
     only. ``grad_clip``: max global grad norm (null: none). ``val_every``: validate every N epochs (and after the
@@ -194,6 +197,8 @@ class TrainConfig:
         _check(self.val_every >= 0, "train.val_every", "must be >= 0")
         _check(self.keep_last_n >= 0, "train.keep_last_n", "must be >= 0")
         _check(self.log_every >= 1, "train.log_every", "must be >= 1")
+        _check(bool(re.fullmatch(r"auto|cpu|cuda(:\d+)?", str(self.device))), "train.device",
+               f"must be auto, cpu, cuda or cuda:N, got {self.device!r}")
 
 
 @dataclass
@@ -332,6 +337,8 @@ def load_config(path: "str | Path", overrides: list[str] = ()) -> Config:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as e:
         raise ConfigError(f"{path}: not valid YAML ({e})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file; give a YAML config or a shipped config's name") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: a config must be a mapping of sections, got {type(data).__name__}")
     try:

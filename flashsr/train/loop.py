@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 import flashsr
 from flashsr.data import Augment, RangePairDataset, read_split, split_dataset
+from flashsr.errors import UsageError, WorkError
 from flashsr.io import write_text_atomic
 from flashsr.metrics import UndefinedMetricWarning, aggregate, evaluate_frame
 from flashsr.models.registry import create_model
@@ -40,7 +41,7 @@ from flashsr.projection import from_network
 from flashsr.sensors import Sensor, get_sensor
 from flashsr.train import checkpoint as ckpt
 from flashsr.train import distributed
-from flashsr.train.config import Config, DataConfig, SimulateConfig, config_to_dict, dump_config, load_config
+from flashsr.train.config import Config, ConfigError, DataConfig, SimulateConfig, config_to_dict, dump_config, load_config
 from flashsr.train.distributed import DistInfo
 from flashsr.train.schedule import learning_rate
 
@@ -49,7 +50,7 @@ RESUME_FREE_KEYS = {"train.device", "train.log_every", "train.tensorboard", "dat
                     "data.cache_dir"}
 
 
-class TrainingError(RuntimeError):
+class TrainingError(WorkError, RuntimeError):
     """A run that cannot start, or had to stop; the message says why and what to do."""
 
 
@@ -112,10 +113,12 @@ def simulate_data(sim: SimulateConfig, root: Path) -> None:
     simulate_cli.add_arguments(parser)
     partial = root.with_name(f".{root.name}.partial")
     print(f"simulating {sim.sequences} sequences x {sim.frames} frames of {sim.sensor} into {root}", flush=True)
-    if simulate_cli.run(parser.parse_args([
+    try:
+        simulate_cli.run(parser.parse_args([
             "--sensor", sim.sensor, "--sequences", str(sim.sequences), "--frames", str(sim.frames),
-            "--seed", str(sim.seed), "--preset", sim.preset, "--out", str(partial), "--no-labels"])):
-        raise TrainingError(f"the simulator refused to write {partial} (message above): delete that folder")
+            "--seed", str(sim.seed), "--preset", sim.preset, "--out", str(partial), "--no-labels"]))
+    except UsageError as e:
+        raise TrainingError(f"the simulator refused to write {partial} ({e}): delete that folder") from None
     try:
         partial.rename(root)
     except OSError:
@@ -152,7 +155,9 @@ def build_data(cfg: Config, out: Path, info: DistInfo) -> tuple[DataLoader, Data
     common = dict(sensor=sensor, factor=d.factor, range_window=d.range_window, seed=cfg.train.seed, cache=d.cache,
                   encoding=d.encoding, cache_dir=d.cache_dir)
     train_ds = RangePairDataset(train_files, augment=Augment(**dataclasses.asdict(d.augment)), **common)
-    val_ds = Subset(RangePairDataset(val_files, **common), range(info.rank, len(val_files), info.world))
+    # validation scores what `flashsr evaluate` scores: windowed input, the ground truth as measured
+    val_ds = Subset(RangePairDataset(val_files, window_target=False, **common),
+                    range(info.rank, len(val_files), info.world))
     sampler = DistributedSampler(train_ds, num_replicas=info.world, rank=info.rank, shuffle=True,
                                  seed=cfg.train.seed, drop_last=True)
     # Workers are not persistent: each epoch's workers get the dataset with the current epoch (set_epoch).
@@ -193,7 +198,9 @@ def loss_fn(pred: torch.Tensor, target: torch.Tensor, kind: str, mask_empty: boo
 @torch.no_grad()
 def validate(model: nn.Module, loader: DataLoader, sensor: Sensor, factor: int, info: DistInfo,
              autocast: contextlib.AbstractContextManager, encoding: str = "log") -> dict[str, float]:
-    """Mean per-frame metrics (:func:`flashsr.metrics.evaluate_frame`, TULIP protocol) over all ranks' frames."""
+    """Mean per-frame metrics (:func:`flashsr.metrics.evaluate_frame`, TULIP protocol) over all ranks' frames:
+    the protocol of ``flashsr evaluate`` when ``loader`` holds the measured ground truth (``window_target=False``,
+    as :func:`build_data` makes it), so ``val_mae`` is the number ``flashsr evaluate`` gives on those frames."""
     model.eval()
     frames = []
     for low, high in loader:
@@ -269,11 +276,18 @@ def train(cfg: Config, resume: bool = False) -> dict[str, Any]:
     2-core VM that made steps several times faster (``benchmarks/README.md``, training throughput).
 
     Raises :class:`TrainingError` for a run that cannot start (unwritable or full output directory, existing run,
-    no batches) or that diverged (non-finite loss; the last good checkpoint is kept).
+    no batches) or that diverged (non-finite loss; the last good checkpoint is kept), :class:`ConfigError` for a
+    ``train.device`` this machine does not have.
     """
+    from flashsr.bench import keep_freed_memory, parse_device
+
+    if cfg.train.device != "auto":
+        try:
+            parse_device(cfg.train.device)
+        except ValueError as e:  # e.g. cuda on a machine without CUDA
+            raise ConfigError(f"train.device: {e}") from None
     info = distributed.setup(cfg.train.device)
     if info.device.type == "cpu":
-        from flashsr.bench import keep_freed_memory
 
         keep_freed_memory()  # page faults for re-allocated activations cost more than the steps here (README)
     try:
@@ -301,7 +315,7 @@ def _train(cfg: Config, resume: bool, info: DistInfo) -> dict[str, Any]:
     raw = model.to(dev)
     opt = torch.optim.AdamW(param_groups(raw, cfg.optim.weight_decay), lr=cfg.optim.lr, betas=cfg.optim.betas,
                             eps=cfg.optim.eps)
-    amp = t.amp if dev.type == "cuda" else "none"
+    amp = t.amp if dev.type == "cuda" or t.amp == "bf16" else "none"  # bf16 autocast uses AMX/AVX-512 on CPUs
     if amp != t.amp and main:
         warnings.warn(f"train.amp={t.amp!r} needs CUDA; training in float32 on {dev}")
     autocast = torch.autocast(dev.type, dtype=torch.bfloat16 if amp == "bf16" else torch.float16,

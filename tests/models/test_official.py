@@ -161,3 +161,28 @@ def test_official_weights_with_mc_dropout(family):
         torch.testing.assert_close(mc.eval()(x), plain.eval()(x), rtol=0, atol=0)
     mean, std = mc_predict(mc, x, samples=3, batch=2, seed=0)
     assert mean.shape == (1, 1, 64, 256) and (std > 0).float().mean() > 0.5
+
+
+@pytest.mark.slow
+def test_official_flash_checkpoint_windows_its_input_to_2_80_m(tmp_path):
+    """Official FLASH training zeroed input pixels outside 2-80 m; its checkpoints must see their input that way."""
+    from flashsr.infer import Upsampler
+    from flashsr.projection import from_network
+
+    path = tmp_path / "flash.pth"
+    torch.save({"model": synth("flash")}, path)
+    up = Upsampler.from_checkpoint(path)
+    seen = []
+
+    def probe(x):
+        seen.append(from_network(x[0, 0]))
+        return x.repeat_interleave(4, dim=2)
+
+    up.model = probe
+    low = torch.full((1, 16, 1024), 10.0)
+    low[0, 0, :3] = torch.tensor([1.0, 100.0, 30.0])
+    up.predict_raw(low)
+    assert seen[0][0, :3].tolist() == pytest.approx([0.0, 0.0, 30.0], abs=1e-4)
+    tulip = tmp_path / "tulip.pth"
+    torch.save({"model": synth("tulip")}, tulip)
+    assert Upsampler.from_checkpoint(tulip).input_window is None  # TULIP trained without one

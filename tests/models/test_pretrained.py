@@ -21,8 +21,8 @@ def test_catalogue_lists_every_shipped_file_and_the_budget_holds():
     files = [weights_path(n) for n in shipped_models()]
     assert all(f.is_file() for f in files)
     assert sum(f.stat().st_size for f in files) <= 25 * 2**20  # the package budget
-    for name in shipped_models():
-        assert read_meta(weights_path(name))["model"] == name
+    for name, entry in shipped_models().items():  # a per-sensor name says its registered model
+        assert read_meta(weights_path(name))["model"] == entry.get("model", name)
 
 
 def test_pretrained_and_load_by_name_give_the_shipped_weights():

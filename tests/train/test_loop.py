@@ -2,6 +2,7 @@
 import collections
 import json
 import math
+import warnings
 from pathlib import Path
 
 import pytest
@@ -193,3 +194,69 @@ def test_cache_gives_the_same_run(tiny_root, tmp_path):
                                    [f"data.cache={cache}"])) for cache in (False, True)]
     a, b = (load_file(str(tmp_path / str(cache) / "last.safetensors")) for cache in (False, True))
     assert runs[0]["step"] == runs[1]["step"] == 8 and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.slow
+def test_resume_keeps_the_best_checkpoint_of_the_earlier_run(tiny_root, tmp_path, monkeypatch):
+    """Epoch 1 validates at 1.0 and is best; the run stops; resumed, epoch 2 validates worse (2.0) and must not
+    replace best.safetensors (best_mae comes back from last.state.pt)."""
+    maes = iter([1.0, 2.0])
+    real_validate, real_save = loop.validate, loop.save_epoch
+    monkeypatch.setattr(loop, "validate", lambda *a, **k: real_validate(*a, **k) | {"mae": next(maes)})
+    saved = []
+
+    def save_then_stop(*args, **kwargs):
+        real_save(*args, **kwargs)
+        saved.append(1)
+        if len(saved) == 1:
+            raise KeyboardInterrupt  # the first run ends after its epoch-1 checkpoint
+
+    monkeypatch.setattr(loop, "save_epoch", save_then_stop)
+    cfg = config_from_dict(tiny_config(tiny_root, tmp_path / "out", epochs=2))
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg)
+    best = Path(cfg.train.out_dir) / "best.safetensors"
+    first = best.read_bytes()
+    summary = train(cfg, resume=True)
+    assert summary["epoch"] == 2 and summary["best_mae"] == 1.0
+    assert best.read_bytes() == first and read_meta(best)["val_mae"] == 1.0
+
+
+def test_val_mae_is_what_evaluate_reports(finished_run):
+    """Validation scores as ``flashsr evaluate`` does: windowed input, ground truth as measured (the tiny frames
+    reach 120 m, so a ground truth clipped to 2-80 m would give another number)."""
+    from flashsr.data import read_split
+    from flashsr.evaluate import scan_frames, score
+    from flashsr.infer import Upsampler
+    from flashsr.metrics import DEFAULT_BINS, aggregate
+
+    cfg, _ = finished_run
+    out = Path(cfg.train.out_dir)
+    files = read_split(out / "split" / "val.txt")[: cfg.data.val_frames]
+    up = Upsampler.from_checkpoint(out / "last.safetensors")
+    rows = score({"m": up}, scan_frames(files, Path(cfg.data.root), up.sensor), up.sensor, ("tulip",), device="cpu",
+                 mc_samples=0, voxel_size=0.1, bins=DEFAULT_BINS)
+    val = [r for r in records(out) if "val_mae" in r][-1]
+    assert val["val_mae"] == pytest.approx(aggregate(m for *_, m in rows)["mean"]["mae"], rel=1e-4)
+
+
+def test_bf16_autocast_trains_on_the_cpu(tiny_root, tmp_path, monkeypatch):
+    """``train.amp: bf16`` autocasts on the CPU too (AMX / AVX-512 bf16): the forward runs in bfloat16, the
+    weights and the optimiser stay float32."""
+    seen = []
+    real_autocast = torch.autocast
+
+    def recording_autocast(device_type, *args, **kwargs):
+        seen.append((device_type, kwargs.get("dtype"), kwargs.get("enabled", True)))
+        return real_autocast(device_type, *args, **kwargs)
+
+    monkeypatch.setattr(loop.torch, "autocast", recording_autocast)
+    cfg = config_from_dict(tiny_config(tiny_root, tmp_path / "out", epochs=2, amp="bf16"))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="train.amp")  # no "needs CUDA; training in float32"
+        summary = train(cfg)
+    assert ("cpu", torch.bfloat16, True) in seen
+    assert math.isfinite(summary["best_mae"])
+    model, _ = load_model(tmp_path / "out" / "last.safetensors")
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+

@@ -1,0 +1,188 @@
+"""``flashsr stream``: up-sample a LiDAR live, rotation by rotation, and publish the dense clouds.
+
+``--udp [PORT]`` receives a sensor's packets (Velodyne on 2368, Ouster lidar packets on 7502 by default);
+``--pcap FILE`` replays a capture to a loopback port at its recorded timing (``--rate realtime``) or as fast as
+it is read (``--rate max``) and receives it the same way. Clouds go to Foxglove (``--foxglove [HOST:]PORT``)
+and/or an MCAP file (``--mcap OUT``); see ``docs/streaming.md``.
+
+Exit codes: 0 the stream ended (a replay's end); 130 stopped by Ctrl-C, outputs complete; 2 refused before
+streaming (bad options, unknown sensor, Ouster without metadata, unreadable pcap, port in use, output exists);
+1 the stream failed (what was published is kept). Errors are one line on stderr (:mod:`flashsr.errors`).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from flashsr.commands._errors import UsageError, WorkError, first_line
+
+VELODYNE_PORT, OUSTER_PORT = 2368, 7502
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--udp", type=int, nargs="?", const=0, metavar="PORT",
+                        help=f"receive packets on this UDP port, every interface (default {VELODYNE_PORT} "
+                             f"Velodyne, {OUSTER_PORT} Ouster)")
+    source.add_argument("--pcap", metavar="FILE", help="replay a capture through a loopback UDP port")
+    p.add_argument("--sensor", default=None,
+                   help="Velodyne model (vlp16, hdl32e, vlp32c, ...; default: from the packets) or 'ouster' "
+                        "(any os* name; the layout comes from --metadata)")
+    p.add_argument("--metadata", default=None, metavar="JSON",
+                   help="Ouster metadata file (needed for Ouster; with --pcap found beside the capture)")
+    p.add_argument("--model", default=None,
+                   help="checkpoint or model name (default: the shipped model trained for the sensor, when the "
+                        "sensor is known before the stream starts (--sensor, --metadata, --pcap), else bilinear_skip)")
+    p.add_argument("--rate", choices=["realtime", "max"], default="realtime", help="--pcap replay speed")
+    p.add_argument("--policy", choices=["drop-oldest", "block"], default="drop-oldest",
+                   help="when up-sampling is slower than the sensor: keep the newest rotation, or queue all")
+    p.add_argument("--mcap", default=None, metavar="OUT", help="write the clouds to this MCAP file")
+    p.add_argument("--foxglove", nargs="?", const="8765", default=None, metavar="[HOST:]PORT",
+                   help="serve the clouds to Foxglove over WebSocket (default 127.0.0.1:8765)")
+    p.add_argument("--sparse", action="store_true", help="also publish the input cloud (/flashsr/points_sparse)")
+    p.add_argument("--frame-id", default=None, help="frame_id of the clouds (default: the sensor's name)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --mcap file")
+    p.add_argument("-v", "--verbose", action="store_true", help="one line per published frame on stderr")
+
+
+def _endpoint(spec: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` -> ``(host, port)``, host 127.0.0.1 by default."""
+    host, _, port = spec.rpartition(":")
+    if not port.isdigit() or int(port) > 65535:
+        raise UsageError(f"--foxglove {spec}: expected [HOST:]PORT, e.g. 8765 or 0.0.0.0:8765")
+    return host or "127.0.0.1", int(port)
+
+
+def _family(args: argparse.Namespace) -> tuple[str, str | None]:
+    """``("velodyne", model or None)`` or ``("ouster", None)`` from ``--sensor``, ``--metadata`` and the capture."""
+    from flashsr.sources import velodyne
+
+    name = args.sensor.lower() if args.sensor else None
+    if name is not None and (name == "ouster" or name.startswith("os")):
+        return "ouster", None
+    if name is not None:
+        try:
+            return "velodyne", velodyne.resolve_model(name).name
+        except ValueError:
+            raise UsageError(f"--sensor {args.sensor}: unknown sensor; give a Velodyne model "
+                             f"({', '.join(velodyne.MODELS)}) or 'ouster'") from None
+    if args.metadata is not None:
+        return "ouster", None
+    if args.pcap is not None and not velodyne.looks_like_velodyne(args.pcap):
+        return "ouster", None
+    return "velodyne", None
+
+
+def _metadata(args: argparse.Namespace) -> str:
+    """The Ouster metadata JSON text (``--metadata``, else found beside ``--pcap``)."""
+    from flashsr.sources import find_metadata
+
+    path = args.metadata or (find_metadata(args.pcap) if args.pcap else None)
+    if path is None:
+        where = f"none found beside {args.pcap}; " if args.pcap else ""
+        raise UsageError(f"an Ouster stream needs its metadata: {where}pass --metadata JSON (the sensor's metadata "
+                         f"file, e.g. from ouster-cli or http://SENSOR/api/v1/sensor/metadata)")
+    from flashsr.sources.ouster import sensor_info
+
+    try:
+        text = Path(path).read_text()
+        sensor_info(text)
+    except OSError as e:
+        raise UsageError(f"--metadata {path}: cannot read ({e.strerror or first_line(e)})") from None
+    except ValueError as e:
+        raise UsageError(f"--metadata {path}: {first_line(e)}") from None
+    return text
+
+
+def _check_mcap(args: argparse.Namespace) -> None:
+    if args.mcap is None:
+        return
+    out = Path(args.mcap)
+    if out.is_dir():
+        raise UsageError(f"--mcap {out}: is a folder; give a file name")
+    if out.exists() and not args.overwrite:
+        raise UsageError(f"--mcap {out}: exists; pass --overwrite to replace")
+    if not out.parent.is_dir():
+        raise UsageError(f"--mcap {out}: folder {out.parent} does not exist")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.mcap is None and args.foxglove is None:
+        raise UsageError("nowhere to publish: give --foxglove [HOST:]PORT and/or --mcap OUT")
+    if args.pcap is None and args.rate != "realtime":
+        raise UsageError("--rate applies to --pcap replays only")
+    _check_mcap(args)
+    foxglove_at = _endpoint(args.foxglove) if args.foxglove is not None else None
+    try:
+        from flashsr import live
+        from flashsr.live.publish import Publisher
+        from flashsr.live.udp import UdpReceiver, lidar_port, read_pcap
+    except ImportError as e:
+        raise UsageError(f"flashsr stream needs the sensors extra: pip install 'flashsr[sensors]' ({e})") from None
+    if args.pcap is not None:
+        from flashsr.sources import check_pcap
+
+        try:
+            check_pcap(args.pcap)
+            port = lidar_port(args.pcap)
+        except ValueError as e:
+            raise UsageError(f"--pcap {first_line(e)}") from None
+    family, model = _family(args)
+    decode = live.ouster_decoder(_metadata(args)) if family == "ouster" else live.velodyne_decoder(model)
+    known = None  # the stream's sensor, where it is known before the first packet
+    if args.pcap is not None:  # the packets' model (or --sensor) and the metadata are checked before streaming
+        from flashsr.sources import open_capture
+
+        try:
+            known = open_capture(args.pcap, sensor=model, metadata=args.metadata).sensor
+        except ValueError as e:
+            raise UsageError(f"--pcap {first_line(e)}") from None
+    elif family == "ouster":
+        from flashsr.sources.ouster import sensor_from_ouster_metadata
+
+        known = sensor_from_ouster_metadata(_metadata(args))
+    elif model is not None:
+        from flashsr.sensors import get_sensor
+        from flashsr.sources.velodyne import MODELS
+
+        known = get_sensor(MODELS[model].sensor) if MODELS[model].sensor else None
+    from flashsr.infer import Upsampler, model_for
+
+    name = args.model or (model_for(known) if known else "bilinear_skip")
+    try:
+        upsampler = Upsampler.load(name, device=args.device)
+    except (FileNotFoundError, ValueError) as e:
+        raise UsageError(f"--model {first_line(e)}") from None
+    default_port = OUSTER_PORT if family == "ouster" else VELODYNE_PORT
+    try:
+        if args.pcap is not None:
+            receiver = UdpReceiver(0, "127.0.0.1", end_on_empty=True)
+        else:
+            receiver = UdpReceiver(args.udp or default_port)
+    except ValueError as e:
+        raise UsageError(first_line(e)) from None
+    try:
+        publisher = Publisher(mcap=args.mcap, foxglove_at=foxglove_at, sparse=args.sparse)
+    except ValueError as e:
+        receiver.close()
+        raise UsageError(first_line(e)) from None
+    source = (f"replaying {args.pcap} ({args.rate}) via UDP 127.0.0.1:{receiver.port}" if args.pcap
+              else f"receiving {family} packets on UDP port {receiver.port}")
+    sinks = ([f"Foxglove ws://{foxglove_at[0]}:{publisher.port}"] if foxglove_at else []) + (
+        [f"MCAP {args.mcap}"] if args.mcap else [])
+    print(f"stream: {source}; model {name}; publishing to {', '.join(sinks)}; "
+          "Ctrl-C to stop", file=sys.stderr)
+    on_frame = (lambda frame: print(frame.line(), file=sys.stderr)) if args.verbose else None
+    try:
+        stats = live.run(receiver, decode, upsampler, publisher, policy=args.policy, frame_id=args.frame_id,
+                         replay_packets=read_pcap(args.pcap, port) if args.pcap else None,
+                         realtime=args.rate == "realtime", on_frame=on_frame)
+    except Exception as e:  # noqa: BLE001 - a failed stream is one line; what was published is kept
+        raise WorkError(f"stream failed: {first_line(e)}") from e
+    finally:
+        publisher.close()
+        receiver.close()
+    print(f"stream: {stats.summary()}" + (f"; wrote {args.mcap}" if args.mcap else ""))
+    return 130 if stats.interrupted else 0

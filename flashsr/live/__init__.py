@@ -1,0 +1,236 @@
+"""Live streaming: rotations assembled from UDP packets as they arrive, up-sampled under the frame-dropping
+policy of :mod:`flashsr.stream`, published to Foxglove and/or MCAP (:mod:`flashsr.live.publish`).
+
+Threads: a receiver thread reads the socket (:class:`~flashsr.live.udp.UdpReceiver`) and decodes the packets
+into rotations (:mod:`flashsr.sources`, which drops and counts partial ones) and stamps each with the receipt
+time (the kernel's, :mod:`flashsr.live.udp`) of the last packet the decoder read before yielding it: the packet
+that completed the rotation, its last one. The calling thread up-samples and publishes them through :func:`flashsr.stream.apply_policy`
+(``"drop-oldest"``: always the newest complete rotation, older waiting ones dropped; ``"block"``: every one).
+A pcap replay runs in a third thread and sends the capture to the receiver over loopback
+(:func:`~flashsr.live.udp.replay`).
+
+Latency of a frame: from that arrival time to the return of the publish call (WebSocket queue and MCAP write
+included).
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Iterator
+
+import numpy as np
+
+from flashsr.live.publish import Publisher
+from flashsr.live.udp import Packet, UdpReceiver, replay
+from flashsr.sensors import Sensor
+from flashsr.sources import DecodeStats, Rotation
+from flashsr.stream import Policy, apply_policy
+
+#: ``decode(packets, stats) -> complete rotations``: a packet decoder of :mod:`flashsr.sources` over received
+#: datagrams, counting rotations and dropped partial ones in ``stats``.
+Decoder = Callable[[Iterator[Packet], DecodeStats], Iterator[Rotation]]
+
+
+def velodyne_decoder(model: str | None = None) -> Decoder:
+    """Velodyne packets (host receipt time as the packet stamp) -> rotations; ``model`` a
+    :data:`flashsr.sources.velodyne.MODELS` name, None: detected from the packets."""
+    from flashsr.sources import velodyne
+
+    return lambda packets, stats: velodyne.decode_packets(((p.wall_s, p.data) for p in packets), model=model,
+                                                          stats=stats)
+
+
+def ouster_decoder(metadata: str) -> Decoder:
+    """Ouster lidar packets -> rotations, ``metadata`` the sensor's metadata JSON text."""
+    from flashsr.sources import ouster
+
+    return lambda packets, stats: ouster.decode_packets((p.data for p in packets), metadata, stats=stats)
+
+
+class _RotationUpsampler:
+    """``upsample(rotation) -> (rotation, dense (M, 4) float32)``, for :func:`flashsr.stream.apply_policy`; a
+    learned model trained for another sensor than the stream's is refused at the first rotation
+    (:func:`flashsr.infer.target_sensor`)."""
+
+    def __init__(self, upsampler: Any) -> None:
+        self.upsampler = upsampler
+        self.targets: dict[Sensor, Sensor] = {}
+
+    def upsample(self, rotation: Rotation) -> tuple[Rotation, np.ndarray]:
+        from flashsr.infer import target_sensor
+
+        up = self.upsampler
+        if rotation.sensor not in self.targets:
+            self.targets[rotation.sensor] = target_sensor(up, rotation.sensor)
+        return rotation, up.upsample(rotation.points[:, :4], sensor=self.targets[rotation.sensor])
+
+
+class _Rotations:
+    """Complete rotations in arrival order: filled by the receiver thread, read as :class:`flashsr.stream.Arrivals`
+    and as the frame iterator by :func:`flashsr.stream.apply_policy` (a frame is freed once pulled)."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._items: dict[int, Rotation] = {}
+        self._times: list[float] = []
+        self._closed = False
+        self._error: BaseException | None = None
+
+    def put(self, rotation: Rotation, arrival_s: float) -> None:
+        with self._cond:
+            self._items[len(self._times)] = rotation
+            self._times.append(arrival_s)
+            self._cond.notify_all()
+
+    def close(self, error: BaseException | None = None) -> None:
+        with self._cond:
+            self._closed, self._error = True, error
+            self._cond.notify_all()
+
+    def _wait_for(self, index: int) -> int:
+        with self._cond:  # short timeouts keep the main thread responsive to Ctrl-C
+            while len(self._times) <= index and not self._closed:
+                self._cond.wait(0.25)
+            if self._error is not None:
+                raise self._error
+            return len(self._times)
+
+    def wait(self, index: int) -> int:
+        return max(self._wait_for(index) - 1, index)
+
+    def time(self, index: int) -> float:
+        return self._times[index]
+
+    def frames(self) -> Iterator[Rotation]:
+        index = 0
+        while self._wait_for(index) > index:
+            with self._cond:
+                rotation = self._items.pop(index)
+            yield rotation
+            index += 1
+
+
+@dataclass
+class FrameLog:
+    """One published frame: ``index`` among complete rotations, ``stamp_s`` (s since the epoch), point counts,
+    ``dropped_before`` (rotations skipped since the previous one), ``compute_s`` (up-sampling) and
+    ``latency_s`` (last packet received -> published), seconds."""
+
+    index: int
+    stamp_s: float
+    points_in: int
+    points_out: int
+    dropped_before: int
+    compute_s: float
+    latency_s: float
+
+    def line(self) -> str:
+        return (f"frame {self.index} stamp {self.stamp_s:.3f}: {self.points_in} -> {self.points_out} points, "
+                f"compute {self.compute_s * 1e3:.1f} ms, latency {self.latency_s * 1e3:.1f} ms, "
+                f"dropped before {self.dropped_before}")
+
+
+@dataclass
+class LiveStats:
+    """Counts of a stream: complete rotations received (``frames_in``), ``upsampled`` (each also published),
+    ``dropped`` by the policy, ``partial`` rotations dropped (cut by the start or end), datagrams received and,
+    for a replay, sent; per-frame latencies (s); whether Ctrl-C ended it."""
+
+    frames_in: int = 0
+    upsampled: int = 0
+    dropped: int = 0
+    partial: int = 0
+    packets: int = 0
+    packets_sent: int | None = None
+    latencies_s: list[float] = field(default_factory=list)
+    interrupted: bool = False
+
+    def summary(self) -> str:
+        lat = np.asarray(self.latencies_s) * 1e3
+        latency = (f"latency median {np.median(lat):.1f} ms, p95 {np.percentile(lat, 95):.1f} ms, max "
+                   f"{lat.max():.1f} ms" if lat.size else "no latency (nothing published)")
+        lost = (f", {self.packets_sent - self.packets} of {self.packets_sent} replayed packets lost"
+                if self.packets_sent is not None and self.packets_sent > self.packets else "")
+        return (f"frames in {self.frames_in}, up-sampled {self.upsampled}, dropped {self.dropped}, partial "
+                f"rotations dropped {self.partial}; {latency}; {self.packets} packets{lost}"
+                + (" (interrupted)" if self.interrupted else ""))
+
+
+def _receive(receiver: UdpReceiver, decode: Decoder, rotations: _Rotations, stats: LiveStats) -> None:
+    last = [0.0]  # receipt time of the newest packet handed to the decoder
+
+    def packets() -> Iterator[Packet]:
+        for packet in receiver.packets():
+            last[0] = packet.mono_s
+            stats.packets += 1
+            yield packet
+
+    decoded = DecodeStats()
+    try:
+        for rotation in decode(packets(), decoded):
+            stats.frames_in += 1
+            rotations.put(rotation, last[0])
+    except BaseException as e:  # noqa: BLE001 - handed to the main thread, which raises it
+        rotations.close(e)
+    else:
+        rotations.close()
+    finally:
+        stats.partial = decoded.partial_dropped
+
+
+def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publisher, *,
+        policy: Policy = "drop-oldest", frame_id: str | None = None,
+        replay_packets: Iterable[tuple[float, bytes]] | None = None, realtime: bool = True,
+        on_frame: Callable[[FrameLog], None] | None = None) -> LiveStats:
+    """Receive, up-sample and publish until the receiver ends (the end of a replay, :meth:`UdpReceiver.stop`)
+    or Ctrl-C (``interrupted`` in the result; the caller still closes ``publisher``). Errors of the decoder, the
+    replay or the up-sampler are raised here once the threads have stopped.
+
+    Args:
+        receiver: the bound socket; a replay needs one made with ``end_on_empty=True``.
+        decode: :func:`velodyne_decoder` or :func:`ouster_decoder` (any ``packets -> rotations``).
+        upsampler: an :class:`~flashsr.infer.Upsampler` (``factor``, ``offset``, ``upsample``); each rotation is
+            up-sampled to its sensor made denser (:meth:`flashsr.sensors.Sensor.high_res`). One point is up-sampled first, as a warm-up.
+        publisher: where the clouds go; ``frame_id`` (default: the rotation's sensor name) is their frame.
+        policy: ``"drop-oldest"`` or ``"block"`` (:mod:`flashsr.stream`).
+        replay_packets: ``(capture time s, payload)`` to send to the receiver's port on 127.0.0.1 from a thread
+            (:func:`~flashsr.live.udp.replay`), ``realtime`` or as fast as the receiver reads.
+        on_frame: called with each published frame's :class:`FrameLog`.
+    """
+    upsampler.upsample(np.array([[10.0, 0.0, 0.0, 0.0]], np.float32))  # warm-up: the first rotation pays no set-up
+    stats, rotations, stop = LiveStats(), _Rotations(), threading.Event()
+    threads = [threading.Thread(target=_receive, args=(receiver, decode, rotations, stats),
+                                name="flashsr-receive", daemon=True)]
+    replay_error: list[Exception] = []
+    if replay_packets is not None:
+        def send() -> None:
+            try:
+                stats.packets_sent = replay(replay_packets, receiver.port, realtime=realtime,
+                                            received_bytes=lambda: receiver.received_bytes, stop=stop)
+            except Exception as e:  # noqa: BLE001 - raised in the calling thread once the stream has ended
+                replay_error.append(e)
+        threads.append(threading.Thread(target=send, name="flashsr-replay", daemon=True))
+    for thread in threads:
+        thread.start()
+    try:
+        for result in apply_policy(rotations.frames(), rotations, _RotationUpsampler(upsampler), policy):
+            rotation, dense = result.points
+            publisher.publish(dense, rotation.points, frame_id or rotation.sensor.name, rotation.stamp_s)
+            latency = time.monotonic() - rotations.time(result.frame_id)
+            stats.upsampled += 1
+            stats.dropped += result.dropped_before
+            stats.latencies_s.append(latency)
+            if on_frame is not None:
+                on_frame(FrameLog(result.frame_id, rotation.stamp_s, len(rotation.points), len(dense),
+                                  result.dropped_before, result.compute_s, latency))
+    except KeyboardInterrupt:
+        stats.interrupted = True
+    finally:
+        stop.set()
+        receiver.stop()
+        for thread in threads:
+            thread.join()
+    if replay_error:
+        raise replay_error[0]
+    return stats

@@ -1,0 +1,120 @@
+"""Publish point clouds as Foxglove ``foxglove.PointCloud`` messages: live over foxglove-sdk's WebSocket server
+and/or into an MCAP file.
+
+Each cloud is one message: fields ``x, y, z, intensity`` float32 (16-byte stride), ``frame_id`` the sensor's,
+``timestamp`` the rotation stamp, an identity pose. The MCAP file is written to a temporary file beside the
+output and renamed onto it by :meth:`Publisher.close`, so the output path only ever holds a complete file.
+"""
+from __future__ import annotations
+
+import collections
+import os
+import threading
+from pathlib import Path
+
+import foxglove
+import numpy as np
+from foxglove.channels import PointCloudChannel
+from foxglove.messages import (PackedElementField, PackedElementFieldNumericType, PointCloud, Pose, Quaternion,
+                               Timestamp, Vector3)
+
+DENSE_TOPIC = "/flashsr/points"
+SPARSE_TOPIC = "/flashsr/points_sparse"
+
+_FIELDS = [PackedElementField(name=name, offset=4 * i, type=PackedElementFieldNumericType.Float32)
+           for i, name in enumerate(("x", "y", "z", "intensity"))]
+
+
+class PublishError(ValueError):
+    """The WebSocket server cannot start (port in use, bad host) or the MCAP output cannot be written."""
+
+
+def point_cloud(points: np.ndarray, frame_id: str, stamp_s: float) -> PointCloud:
+    """A ``foxglove.PointCloud`` of ``points`` ``(N, >=4)`` (x, y, z m, intensity; later columns ignored) stamped
+    ``stamp_s`` (s since the epoch)."""
+    data = np.ascontiguousarray(points[:, :4], dtype=np.float32)
+    sec = int(np.floor(stamp_s))
+    nsec = min(int(round((stamp_s - sec) * 1e9)), 999_999_999)
+    return PointCloud(timestamp=Timestamp(sec, nsec), frame_id=frame_id,
+                      pose=Pose(position=Vector3(x=0.0, y=0.0, z=0.0),
+                                orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
+                      point_stride=16, fields=_FIELDS, data=data.tobytes())
+
+
+class _Subscriptions:
+    """A foxglove ``ServerListener`` that counts the WebSocket subscriptions per topic."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.count: collections.Counter[str] = collections.Counter()
+
+    def on_subscribe(self, client: object, channel: "foxglove.websocket.ChannelView") -> None:
+        with self.lock:
+            self.count[channel.topic] += 1
+
+    def on_unsubscribe(self, client: object, channel: "foxglove.websocket.ChannelView") -> None:
+        with self.lock:
+            self.count[channel.topic] -= 1
+
+
+class Publisher:
+    """The dense cloud on :data:`DENSE_TOPIC` (and the sparse input on :data:`SPARSE_TOPIC` with ``sparse``) to
+    a WebSocket server at ``foxglove=(host, port)`` (port 0: a free one, see :attr:`port`) and/or ``mcap``.
+
+    Uses a foxglove :class:`~foxglove.Context` of its own, so several publishers in one process stay apart.
+    """
+
+    def __init__(self, *, mcap: "str | Path | None" = None, foxglove_at: tuple[str, int] | None = None,
+                 sparse: bool = False) -> None:
+        self.context = foxglove.Context()
+        self.mcap = Path(mcap) if mcap is not None else None
+        self.server = self._writer = None
+        self._subscriptions = _Subscriptions()
+        if foxglove_at is not None:
+            host, port = foxglove_at
+            try:
+                self.server = foxglove.start_server(name="flashsr stream", host=host, port=port,
+                                                    context=self.context, server_listener=self._subscriptions)
+            except RuntimeError as e:
+                reason = "port in use" if "in use" in str(e) else str(e).split(": ", 1)[-1]
+                raise PublishError(f"--foxglove {host}:{port}: cannot start the WebSocket server "
+                                   f"({reason})") from None
+        if self.mcap is not None:
+            self._temp = self.mcap.with_name(f".{self.mcap.name}.{os.getpid()}.tmp")
+            try:
+                self._writer = foxglove.open_mcap(self._temp, allow_overwrite=True, context=self.context)
+            except Exception as e:  # noqa: BLE001 - foxglove raises its own error types for I/O problems
+                self.close(keep=False)
+                raise PublishError(f"--mcap {self.mcap}: cannot write ({e})") from None
+        self.dense = PointCloudChannel(DENSE_TOPIC, context=self.context)
+        self.sparse = PointCloudChannel(SPARSE_TOPIC, context=self.context) if sparse else None
+
+    @property
+    def port(self) -> int | None:
+        """The WebSocket server's port (None without a server)."""
+        return self.server.port if self.server is not None else None
+
+    def subscribers(self, topic: str = DENSE_TOPIC) -> int:
+        """How many WebSocket clients are subscribed to ``topic`` now."""
+        with self._subscriptions.lock:
+            return self._subscriptions.count[topic]
+
+    def publish(self, dense: np.ndarray, sparse: np.ndarray, frame_id: str, stamp_s: float) -> None:
+        """Log one rotation: ``dense`` ``(M, >=4)`` and, when enabled, ``sparse`` ``(N, >=4)`` points."""
+        self.dense.log(point_cloud(dense, frame_id, stamp_s))
+        if self.sparse is not None:
+            self.sparse.log(point_cloud(sparse, frame_id, stamp_s))
+
+    def close(self, keep: bool = True) -> None:
+        """Finish the MCAP file and move it onto the output (``keep=False``: delete it), stop the server.
+        Safe to call twice."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+            if keep:
+                os.replace(self._temp, self.mcap)
+            else:
+                self._temp.unlink(missing_ok=True)
+        if self.server is not None:
+            self.server.stop()
+            self.server = None

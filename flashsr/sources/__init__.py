@@ -1,0 +1,236 @@
+"""Real sensor captures: Velodyne and Ouster ``.pcap`` files decoded into full rotations.
+
+A capture is read lazily, one :class:`Rotation` (one full 360-degree sweep) at a time. Velodyne packets are decoded
+with ``velodyne_decoder`` (:mod:`flashsr.sources.velodyne`), Ouster packets with ``ouster.sdk`` and the sensor's
+metadata JSON (:mod:`flashsr.sources.ouster`); both need the ``sensors`` extra (``pip install 'flashsr[sensors]'``).
+
+Rotations that do not cover a full sweep (a capture that starts or ends mid-rotation, a gap in the packets) are
+dropped, never mixed in, and counted: :attr:`Capture.partial_dropped` after a pass, ``DecodeStats`` for the packet
+level decoders. Point conventions follow the decoded scans in ``shared/data/real`` (its README):
+
+- points ``(N, 5)`` float32: x, y, z metres in the sensor frame, intensity (Velodyne 0-255; Ouster reflectivity),
+  ring (Velodyne: velodyne_decoder's ring, 0 = lowest laser; Ouster: image row, 0 = top beam);
+- Ouster rotations keep only returns with range > 0 and also carry the destaggered range image.
+
+Problems with a file raise :class:`CaptureError` (a ``ValueError``) naming the file and the problem.
+"""
+from __future__ import annotations
+
+import mmap
+import struct
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from flashsr.sensors import Sensor
+
+CAPTURE_SUFFIXES = (".pcap",)
+_PCAP_MAGICS = {b"\xd4\xc3\xb2\xa1": "<", b"\xa1\xb2\xc3\xd4": ">", b"\x4d\x3c\xb2\xa1": "<", b"\xa1\xb2\x3c\x4d": ">"}
+_PCAPNG_MAGIC = b"\x0a\x0d\x0d\x0a"
+
+
+class CaptureError(ValueError):
+    """A capture that cannot be used; the message names the file and the problem."""
+
+    def __init__(self, path: "str | Path", problem: str):
+        super().__init__(f"{path}: {problem}")
+        self.path = Path(path)
+
+
+@dataclass(frozen=True)
+class Rotation:
+    """One full rotation of a spinning LiDAR.
+
+    Attributes:
+        points: ``(N, 5)`` float32: x, y, z metres in the sensor frame, intensity, ring (a float holding an int).
+        time_s: ``(N,)`` float64 time of each point in seconds: Velodyne the capture (host) time plus the firing
+            offset; Ouster the column timestamps of the packets, in the sensor's clock (see its timestamp mode).
+        stamp_s: the rotation's time in seconds: Velodyne the host time of its last packet (velodyne_decoder's
+            stamp); Ouster the timestamp of its first column.
+        sensor: full-resolution layout of this sensor (per-laser elevation table).
+        index: 0-based index among the complete rotations of the source.
+        image: Ouster only: ``(H, W)`` float32 range image in metres, destaggered, row 0 = top beam, 0 = no return.
+    """
+
+    points: np.ndarray
+    time_s: np.ndarray
+    stamp_s: float
+    sensor: Sensor
+    index: int
+    image: np.ndarray | None = None
+
+
+@dataclass
+class DecodeStats:
+    """Counts kept by the packet decoders while they run: complete ``rotations`` yielded, ``partial_dropped``."""
+
+    rotations: int = 0
+    partial_dropped: int = 0
+
+
+class Capture:
+    """A capture file as an iterable of :class:`Rotation` (each pass decodes the file again).
+
+    Attributes:
+        path: the capture file.
+        sensor: the sensor's full-resolution layout (known on opening).
+        kind: ``"velodyne"`` or ``"ouster"``.
+        partial_dropped: partial rotations dropped by the last complete pass (None before one).
+    """
+
+    def __init__(self, path: Path, sensor: Sensor, kind: str,
+                 decode: Callable[[DecodeStats], Iterator[Rotation]]):
+        self.path, self.sensor, self.kind = path, sensor, kind
+        self.partial_dropped: int | None = None
+        self._total: int | None = None
+        self._decode = decode
+
+    def __iter__(self) -> Iterator[Rotation]:
+        stats = DecodeStats()
+        try:
+            yield from self._decode(stats)
+        except ValueError as e:
+            raise CaptureError(self.path, str(e)) from None
+        self.partial_dropped, self._total = stats.partial_dropped, stats.rotations
+
+    @property
+    def rotations_total(self) -> int:
+        """Number of complete rotations (decodes the capture once if no pass has finished yet)."""
+        if self._total is None:
+            for _ in self:
+                pass
+        return self._total
+
+    def __repr__(self) -> str:
+        return f"Capture({str(self.path)!r}, sensor={self.sensor.name!r}, kind={self.kind!r})"
+
+
+def is_capture(path: "str | Path") -> bool:
+    """True for a sensor capture file (``.pcap``, any case)."""
+    return Path(path).suffix.lower() in CAPTURE_SUFFIXES
+
+
+def find_metadata(path: "str | Path") -> Path | None:
+    """The Ouster metadata JSON of capture ``path``: ``X.json`` beside ``X.pcap``, else the ``.json`` in its folder
+    whose name (without suffix) is the longest prefix of the capture's (``A_1024x10_lb.pcap`` -> ``A_1024x10.json``);
+    None when there is none."""
+    path = Path(path)
+    exact = path.with_suffix(".json")
+    if exact.is_file():
+        return exact
+    stem = path.stem
+    found = [p for p in path.parent.glob("*.json") if p.is_file() and stem.startswith(p.stem) and p.stem]
+    return max(found, key=lambda p: len(p.stem)) if found else None
+
+
+def check_pcap(path: "str | Path") -> int:
+    """Check that ``path`` is a whole classic pcap file; returns its number of packet records.
+
+    Raises :class:`CaptureError` for a missing or empty file, pcapng or any other format, a file cut off inside a
+    record, and a pcap without packets.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CaptureError(path, "no such file")
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        head = f.read(24)
+        if head[:4] == _PCAPNG_MAGIC:
+            raise CaptureError(path, "pcapng is not supported; convert it with `editcap -F pcap IN.pcapng OUT.pcap`")
+        if len(head) < 24 or head[:4] not in _PCAP_MAGICS:
+            raise CaptureError(path, f"not a pcap file (starts with {head[:4].hex() or 'nothing'}, "
+                                     "expected the pcap magic a1b2c3d4 or a1b23c4d)")
+        if size == 24:
+            raise CaptureError(path, "pcap holds no packets")
+        order = _PCAP_MAGICS[head[:4]]
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+            offset, records = 24, 0
+            while offset < size:
+                if offset + 16 > size:
+                    raise CaptureError(path, f"truncated: packet record {records} header ends past the end of the "
+                                             f"file ({size} bytes); the capture was cut off")
+                (incl,) = struct.unpack_from(order + "I", buf, offset + 8)
+                offset += 16 + incl
+                if offset > size:
+                    raise CaptureError(path, f"truncated: packet record {records} ends at byte {offset}, past the end "
+                                             f"of the file ({size} bytes); the capture was cut off")
+                records += 1
+    return records
+
+
+def open_capture(path: "str | Path", *, sensor: str | None = None,
+                 metadata: "str | Path | None" = None) -> Capture:
+    """Open a Velodyne or Ouster ``.pcap`` as a :class:`Capture` of full rotations.
+
+    Args:
+        path: the ``.pcap`` file.
+        sensor: Velodyne model to decode as (``"vlp16"``, ``"hdl32e"``, ``"vlp32c"``, ...; see
+            :data:`flashsr.sources.velodyne.MODELS`) where the packets do not say it or say it wrongly; it overrides
+            the packets' product id. Ouster captures take their sensor from the metadata.
+        metadata: Ouster metadata JSON; by default found beside the capture (:func:`find_metadata`). Giving it
+            means the capture is an Ouster one.
+
+    The sensor is detected when opening: Velodyne from the packets' product id (checked against their timing),
+    Ouster from the metadata. Errors (:class:`CaptureError`) name the file and what to pass.
+    """
+    path = Path(path)
+    if not is_capture(path):
+        raise CaptureError(path, f"not a capture file (expected {', '.join(CAPTURE_SUFFIXES)})")
+    check_pcap(path)
+    from flashsr.sources import ouster, velodyne
+
+    meta = Path(metadata) if metadata is not None else None
+    if meta is None and not velodyne.looks_like_velodyne(path):
+        meta = find_metadata(path)
+        if meta is None:
+            raise CaptureError(path, "no Velodyne packets (1206-byte UDP payloads) in the capture and no Ouster "
+                                     f"metadata JSON beside it ({path.with_suffix('.json').name} or a prefix of the "
+                                     "name); pass metadata=PATH (--metadata) for an Ouster capture")
+    if meta is not None:
+        if sensor is not None:
+            warnings.warn(f"{path}: an Ouster capture takes its sensor from the metadata; sensor={sensor!r} ignored")
+        return ouster.open_pcap(path, meta)
+    try:
+        return velodyne.open_pcap(path, sensor)
+    except ValueError as e:
+        raise CaptureError(path, str(e)) from None
+
+
+def iter_scans(path: "str | Path", sensor: str | None = None
+               ) -> Iterator[tuple[str, np.ndarray, Rotation | None]]:
+    """Scans under ``path`` by name: ``(name, points (N, >=3) float32, rotation or None)``.
+
+    A capture yields each complete rotation as ``<stem>_r000123`` (its index) with its ``(N, 5)`` points; a plain
+    scan file (:func:`flashsr.io.read_scan`) yields itself (name = its output stem, rotation None); a folder yields
+    every scan file and capture in it (hidden ones skipped), in sorted path order. ``sensor`` is passed to
+    :func:`open_capture` for captures (plain scans ignore it).
+    """
+    from flashsr.data.layouts import find_scans
+    from flashsr.io import output_name, read_scan
+
+    root = Path(path)
+    files = [root] if root.is_file() else find_scans(root) + [
+        p for p in root.rglob("*") if p.is_file() and is_capture(p)
+        and not any(part.startswith(".") for part in p.relative_to(root).parts)]
+    for file in sorted(files):
+        if is_capture(file):
+            stem = output_name(file, "")
+            for rot in open_capture(file, sensor=sensor):
+                yield f"{stem}_r{rot.index:06d}", rot.points, rot
+        else:
+            yield output_name(file, ""), read_scan(file), None
+
+
+def rotation_image(rot: Rotation, sensor: Sensor | None = None) -> np.ndarray:
+    """``(H, W)`` float32 range image in metres of ``rot`` for ``sensor`` (default its own): the sensor's
+    destaggered image where it has one of that shape (Ouster), else the points projected
+    (:func:`flashsr.projection.project`)."""
+    from flashsr.projection import project
+
+    sensor = sensor or rot.sensor
+    if rot.image is not None and rot.image.shape == (sensor.beams, sensor.width):
+        return np.ascontiguousarray(rot.image, dtype=np.float32)
+    return project(rot.points, sensor).range

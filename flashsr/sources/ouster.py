@@ -1,0 +1,160 @@
+"""Ouster UDP lidar packets + metadata JSON -> full rotations, decoded with ``ouster.sdk`` (1.0).
+
+Packets are batched into frames by the SDK's ``FrameBatcher``; a frame is complete when every column of it arrived
+(``LidarFrame.complete()``): others (a capture starting or ending mid-frame, lost packets) are dropped and counted.
+Points are the staggered frame's pixels with range > 0, in row-major order, in the sensor frame (``XYZLut``), with
+reflectivity as intensity and the row (0 = top beam) as ring; ``image`` is the destaggered range in metres. Only the
+first return is read.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+
+from flashsr.sensors import Sensor
+from flashsr.sources import Capture, CaptureError, DecodeStats, Rotation
+
+#: Range the flashsr sensor of a product line keeps, metres: above the datasheet maximum range (OS0 100 m,
+#: OS1 200 m, OS2 400 m) so that no return the sensor reports is blanked by a projection.
+MAX_RANGE_M = {"OS-0": 120.0, "OS-1": 250.0, "OS-2": 450.0}
+
+
+def _core():
+    try:
+        from ouster.sdk import core
+    except ImportError as e:
+        raise ImportError("reading Ouster packets needs ouster-sdk: pip install 'flashsr[sensors]'") from e
+    return core
+
+
+def sensor_info(metadata: str):
+    """``ouster.sdk.core.SensorInfo`` from metadata JSON text; ``ValueError`` when the SDK cannot parse it."""
+    try:
+        return _core().SensorInfo(metadata)
+    except RuntimeError as e:
+        raise ValueError(f"not valid Ouster metadata ({e})") from None
+
+
+def sensor_from_ouster_metadata(metadata: str, name: str | None = None, *, width: int | None = None,
+                                description: str | None = None) -> Sensor:
+    """The :class:`~flashsr.sensors.Sensor` of an Ouster sensor from its metadata JSON text.
+
+    Rows are the beams at their ``beam_altitude_angles`` (row 0 = top beam), ``width`` the metadata's columns per
+    frame unless given, the beam height the ``lidar_to_sensor_transform``'s z offset (the radial
+    ``lidar_origin_to_beam_origin_mm`` has no place in a Sensor and is left out). Columns use the ``"rangenet"``
+    azimuth, which turns the way the destaggered image does: projecting a rotation's points gives its ``image``
+    rolled by the beams' mean azimuth offset (about 12 of 1024 columns on the OS1s). ``name`` defaults to
+    ``<product line>-<width>`` (``os1-128-1024``; ``ouster-<beams>-<width>`` without a product line).
+    """
+    info = sensor_info(metadata)
+    elev = np.asarray(info.beam_altitude_angles, dtype=np.float64)
+    if len(elev) != info.h or not (np.diff(elev) < 0).all():
+        raise ValueError(f"Ouster metadata: beam_altitude_angles must hold {info.h} strictly decreasing angles "
+                         "(top beam first)")
+    width = width or info.format.columns_per_frame
+    line = info.prod_line or ""
+    family = line[:4]
+    name = name or (f"{line.lower().replace('os-', 'os', 1)}-{width}" if line else f"ouster-{info.h}-{width}")
+    height = float(np.asarray(info.lidar_to_sensor_transform)[2, 3]) / 1000.0
+    return Sensor(name, info.h, width, elevations_deg=tuple(round(float(e), 4) for e in elev), row0="top",
+                  azimuth="rangenet", max_range=MAX_RANGE_M.get(family, 250.0),
+                  beam_heights_m=(round(height, 5),) * info.h if height else None,
+                  description=description or f"Ouster {line or 'sensor'} {info.h}x{width} from its metadata "
+                                             "(beam_altitude_angles), destaggered, row 0 top")
+
+
+def _layout(metadata: str) -> Sensor:
+    """The sensor of ``metadata``: the built-in one with the same layout where there is one (stable names)."""
+    from flashsr.sensors import SENSORS
+
+    layout = sensor_from_ouster_metadata(metadata)
+    same = dict(layout.to_dict(), name="", description="")
+    return next((s for s in SENSORS.values() if dict(s.to_dict(), name="", description="") == same), layout)
+
+
+def open_pcap(path: Path, metadata: Path) -> Capture:
+    """An Ouster capture with its metadata JSON file."""
+    if not metadata.is_file():
+        raise CaptureError(path, f"Ouster metadata {metadata} does not exist")
+    try:
+        text = metadata.read_text()
+        info = sensor_info(text)
+        layout = _layout(text)
+    except (ValueError, UnicodeDecodeError) as e:
+        raise CaptureError(path, f"metadata {metadata.name}: {e}") from None
+
+    def decode(stats: DecodeStats) -> Iterator[Rotation]:
+        from ouster.sdk import pcap
+
+        packets = (p for _, p in pcap.PcapPacketSource(str(path), sensor_info=[info])
+                   if isinstance(p, _core().LidarPacket))
+        yield from _rotations(packets, info, layout, stats, path.name)
+
+    return Capture(path, layout, "ouster", decode)
+
+
+def decode_packets(packets: Iterable[bytes], metadata: str, *, stats: DecodeStats | None = None
+                   ) -> Iterator[Rotation]:
+    """Full rotations from Ouster UDP payloads.
+
+    Args:
+        packets: UDP payloads in arrival order; those not of the metadata's lidar packet size (IMU packets) are
+            skipped.
+        metadata: the sensor's metadata JSON text.
+        stats: optional :class:`~flashsr.sources.DecodeStats`, updated as rotations are yielded or dropped.
+
+    Yields:
+        :class:`~flashsr.sources.Rotation` per complete frame (with ``image``); partial frames are counted.
+    """
+    core = _core()
+    info = sensor_info(metadata)
+    layout = _layout(metadata)
+    fmt = core.PacketFormat(info)
+    size = fmt.lidar_packet_size
+
+    def lidar_packets() -> Iterator:
+        for data in packets:
+            if len(data) == size:
+                packet = core.LidarPacket(fmt)
+                packet.buf[:] = np.frombuffer(data, dtype=np.uint8)
+                yield packet
+
+    yield from _rotations(lidar_packets(), info, layout, stats or DecodeStats(), "the packets")
+
+
+def _rotations(packets: Iterable, info, sensor: Sensor, stats: DecodeStats, source: str) -> Iterator[Rotation]:
+    """Batch lidar packets into frames; yield the complete ones as rotations, count the others."""
+    core = _core()
+    batcher = core.FrameBatcher(info)
+    lut = core.XYZLut(info)
+    frame, seen = core.LidarFrame(info), False
+    for packet in packets:
+        seen = True
+        if batcher.batch(packet, frame):
+            yield from _finish(frame, info, lut, sensor, stats)
+            frame = core.LidarFrame(info)
+    if not seen:
+        raise ValueError(f"no Ouster lidar packets of {core.PacketFormat(info).lidar_packet_size} bytes (the "
+                         f"metadata's {info.format.udp_profile_lidar} profile) in {source}; is it the right metadata?")
+    if frame.frame_id >= 0:  # a fresh frame has id -1
+        yield from _finish(frame, info, lut, sensor, stats)
+
+
+def _finish(frame, info, lut, sensor: Sensor, stats: DecodeStats) -> Iterator[Rotation]:
+    if not frame.complete():
+        stats.partial_dropped += 1
+        return
+    core = _core()
+    rng = frame.field(core.ChanField.RANGE)
+    hit = rng > 0
+    rows, cols = np.nonzero(hit)
+    refl = (frame.field(core.ChanField.REFLECTIVITY)[hit] if frame.has_field(core.ChanField.REFLECTIVITY)
+            else np.zeros(len(rows)))
+    points = np.column_stack([lut(rng)[hit], refl, rows]).astype(np.float32)
+    stamps = np.asarray(frame.timestamp, dtype=np.float64) * 1e-9
+    image = core.destagger(info, rng).astype(np.float32) / np.float32(1000.0)
+    yield Rotation(points, stamps[cols], float(stamps[frame.get_first_valid_column()]), sensor, stats.rotations,
+                   image)
+    stats.rotations += 1

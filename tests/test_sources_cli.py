@@ -1,0 +1,92 @@
+"""Sensor captures and ROS bags through the commands: ``upsample``, ``evaluate``, ``prepare``, ``figure``."""
+import json
+
+import numpy as np
+import pytest
+
+from flashsr.cli import main
+
+CAPTURES = [  # (capture in pcap/, its decoded first rotation, extra options)
+    ("hdl32_example.pcap", "velodyne-hdl32e/hdl32e_frame0.bin", []),
+    ("velodyne_example.pcap", "velodyne-vlp16/vlp16_example_frame0.bin", []),
+    ("velodyne_vlp16.pcap", "velodyne-vlp16/vlp16_testfile_frame0.bin", ["--sensor", "vlp16"]),
+    ("OS-1-32-G_v2.1.1_1024x10.pcap", "ouster-os1-32/OS-1-32-G_v2.1.1_1024x10_frame0.bin", []),
+    ("OS-1-128_v2.3.0_1024x10_lb_n3.pcap", "ouster-os1-128/OS-1-128_v2.3.0_1024x10_lb_n3_frame0.bin", []),
+    ("ouster_example.pcap", "ouster-os1-64/rustlidarutils_ouster_example_frame0.bin", []),
+]
+
+
+@pytest.mark.parametrize("capture, reference, extra", CAPTURES, ids=[c[0] for c in CAPTURES])
+def test_every_capture_upsamples_to_full_rotations_that_keep_the_decoded_points(real_data, tmp_path, capsys,
+                                                                                 capture, reference, extra):
+    out = tmp_path / "out"
+    args = ["upsample", str(real_data / "pcap" / capture), "-o", str(out), "--model", "bilinear_skip",
+            "--format", "npy", *extra]
+    assert main(args) == 0
+    stem = capture[: -len(".pcap")]
+    files = sorted(out.glob(f"{stem}_r*.npy"))
+    assert files and files[0].name == f"{stem}_r000000.npy"
+    ref = np.fromfile(real_data / reference, dtype=np.float32).reshape(-1, 5)
+    dense = np.load(files[0])  # all five columns: x, y, z, intensity, ring
+    assert len(dense) > 1.5 * len(ref)  # the predicted rows were added ...
+    np.testing.assert_array_equal(dense[: len(ref)], ref)  # ... after the rotation's own points, bit for bit
+    text = capsys.readouterr().out
+    assert f"written {len(files)} rotation(s), skipped 0 existing" in text and "partial one(s) dropped" in text
+    assert main(args) == 0  # a rerun resumes: every finished rotation is kept
+    assert f"written 0 rotation(s), skipped {len(files)} existing" in capsys.readouterr().out
+
+
+def test_a_model_of_another_sensor_is_refused_naming_the_one_that_fits(real_data, tmp_path, capsys):
+    rc = main(["upsample", str(real_data / "pcap" / "ouster_example.pcap"), "-o", str(tmp_path / "o"),
+               "--model", "flash_small"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "flash_small was trained for sensor kitti-tulip" in err
+    assert "os1-64-1024 is the high-res sensor of tulip_tiny_os1-64: add --drop-beams 4" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_prepare_writes_the_destaggered_images_of_a_capture(real_data, tmp_path):
+    capture = real_data / "pcap" / "OS-1-128_v2.3.0_1024x10_lb_n3.pcap"
+    assert main(["prepare", str(capture), "--out", str(tmp_path / "p")]) == 0
+    images = sorted((tmp_path / "p" / "OS-1-128_v2.3.0_1024x10_lb_n3").glob("*.npy"))
+    assert len(images) == 3
+    ref = np.load(real_data / "ouster-os1-128" / "OS-1-128_v2.3.0_1024x10_lb_n3_frame0_range_m_destaggered.npy")
+    np.testing.assert_array_equal(np.load(images[0]), ref)
+    assert json.loads((tmp_path / "p" / "prepare.json").read_text())["sensor"]["name"] == "os1-128-1024"
+
+
+def test_figure_of_a_capture_rotation_that_is_not_there_is_refused(real_data, tmp_path, capsys):
+    rc = main(["figure", str(real_data / "pcap" / "ouster_example.pcap"), "--rotation", "5", "--model",
+               "bilinear_skip", "--out", str(tmp_path / "f.png")])
+    assert rc == 2 and "has 1 complete rotation(s)" in capsys.readouterr().err
+    assert not (tmp_path / "f.png").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model, capture", [("tulip_tiny_os1-64", "ouster_example.pcap"),
+                                            ("tulip_tiny_os1-128", "OS-1-128_v2.3.0_1024x10_lb_n3.pcap")])
+def test_shipped_ouster_models_beat_linear_interpolation_on_real_frames(real_data, tmp_path, model, capture):
+    """The acceptance bar of the per-sensor models: all four metrics against linear interpolation in metres, on
+    the real frames of their sensor (rows 0::4 in, the full destaggered image as ground truth)."""
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--model", model, "--compare", "bilinear", "--data", str(real_data / "pcap" / capture),
+                 "--protocol", "tulip", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    ours, linear = (summary["results"][m]["tulip"]["mean"] for m in (model, "bilinear"))
+    assert ours["mae"] < linear["mae"] and ours["cd"] < linear["cd"]
+    assert ours["iou"] > linear["iou"] and ours["f1"] > linear["f1"]
+
+
+def test_a_packet_bag_is_upsampled_onto_its_sensor_made_denser(real_data, tmp_path, capsys):
+    src = real_data / "rosbag" / "nebula_vlp16"
+    assert main(["upsample", str(src), "-o", str(tmp_path / "dense"), "--model", "bilinear_skip"]) == 0
+    text = capsys.readouterr().out
+    assert "4 messages copied, 4 clouds up-sampled onto /flashsr/points" in text
+    from flashsr.sources import rosbag
+
+    clouds = list(rosbag.iter_clouds(tmp_path / "dense", "/flashsr/points"))
+    inputs = list(rosbag.iter_clouds(src))
+    assert len(clouds) == 4
+    for dense, sparse in zip(clouds, inputs):
+        assert len(dense.points) > 1.5 * len(sparse.points)
+        np.testing.assert_array_equal(dense.points[: len(sparse.points), :3], sparse.points[:, :3])
