@@ -99,12 +99,28 @@ def machine_info(device: torch.device) -> dict[str, Any]:
     except ImportError:
         ort = {"onnxruntime": None}
     return {
-        "cpu": cpu, "cpu_count": __import__("os").cpu_count(), "platform": platform.platform(),
+        "cpu": cpu, "cpu_count": __import__("os").cpu_count(), "cpu_features": cpu_features(),
+        "platform": platform.platform(),
         "python": platform.python_version(), "torch": torch.__version__, **ort,
         "threads": torch.get_num_threads(), "device": str(device),
         "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu,
         "cuda": torch.version.cuda if device.type == "cuda" else None,
     }
+
+
+#: CPU features that decide which reduced-precision mode can be fast: AMX tiles (bf16, int8), AVX-512 bf16 and
+#: VNNI (int8 dot products); without them bf16 autocast and int8 run emulated, slower than float32.
+FAST_PRECISION_FLAGS = ("amx_bf16", "amx_int8", "avx512_bf16", "avx512_vnni", "avx_vnni", "avx512f", "avx2")
+
+
+def cpu_features() -> list[str]:
+    """Which of :data:`FAST_PRECISION_FLAGS` this CPU has (``/proc/cpuinfo`` flags; empty where unknown)."""
+    try:
+        flags = next(line.split(":", 1)[1].split() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                     if line.startswith("flags"))
+    except (OSError, StopIteration):
+        return []
+    return [f for f in FAST_PRECISION_FLAGS if f in flags]
 
 
 # --- memory and timing ---------------------------------------------------------------------------------------
@@ -325,7 +341,8 @@ def format_report(stats: list[dict[str, Any]], modes: list[str], machine: dict[s
         return f"{1000 * s['time_per_frame_s']:.2f}" if "time_per_frame_s" in s else "error"
 
     width = max(len("Method"), *map(len, labels))
-    lines = [f"{machine['device_name']} | torch {machine['torch']} | threads {machine['threads']}",
+    lines = [f"{machine['device_name']} | torch {machine['torch']} | threads {machine['threads']} | CPU features: "
+             f"{', '.join(machine.get('cpu_features') or ['none of ' + ', '.join(FAST_PRECISION_FLAGS)])}",
              "Time/frame (ms, median)",
              f"{'Method':<{width}} | " + " | ".join(f"{m:>9}" for m in modes)]
     lines += [f"{label:<{width}} | " + " | ".join(f"{cell(by.get((label, m))):>9}" for m in modes)
