@@ -364,7 +364,7 @@ def test_simulate_refused_set_leaves_nothing_for_the_corrected_retry(workspace, 
 
 def test_debug_prints_the_traceback_too(workspace, capsys, monkeypatch):
     rc, _, err = run_cli(["--debug", "models", "nosuch"], capsys)
-    assert rc == 2 and "Traceback" in err and err.splitlines()[-1].startswith("error: no registered model")
+    assert rc == 2 and "Traceback" in err and err.splitlines()[-1].startswith("error: no registered or shipped model")
     monkeypatch.setenv("FLASHSR_DEBUG", "1")
     rc, _, err = run_cli(["models", "nosuch"], capsys)
     assert rc == 2 and "Traceback" in err

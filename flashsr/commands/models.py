@@ -14,15 +14,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("pattern", nargs="?", default="*", help="shell pattern, e.g. 'flash*'")
 
 
+def _cells(scores: dict[str, float]) -> str:
+    return ", ".join(f"{m.upper()} {scores[m]:.3f}" for m in _METRICS if m in scores)
+
+
 def run(args: argparse.Namespace) -> int:
     names = list_models(args.pattern)
-    if not names:
-        raise UsageError(f"no registered model matches {args.pattern!r}; `flashsr models` lists them all")
+    shipped = {k: v for k, v in shipped_models().items() if fnmatch.fnmatch(k, args.pattern)}
+    if not names and not shipped:
+        raise UsageError(f"no registered or shipped model matches {args.pattern!r}; `flashsr models` lists them all")
     for name in names:
         n = sum(p.numel() for p in create_model(name).parameters())
         shipped = "  [shipped weights]" if name in shipped_models() else ""
         print(f"{name:24s} {n:>12,d} parameters{shipped}")
-    shipped = {k: v for k, v in shipped_models().items() if fnmatch.fnmatch(k, args.pattern)}
     if not shipped:
         return 0
     print(f"\nshipped weights (Upsampler.load(NAME), create_model(NAME, pretrained=True), --model NAME); "
@@ -33,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"  recipe:     {entry['recipe']}")
         print(f"  command:    {entry['command']}\n  cost:       {entry['cost']}")
         for data, scores in entry.get("scores", {}).items():
-            cells = ", ".join(f"{m.upper()} {scores[m]:.3f}" for m in _METRICS if m in scores)
-            print(f"  {data}: {cells}")
+            print(f"  {data}: {_cells(scores)}")
+            for baseline, theirs in entry.get("baselines", {}).get(data, {}).items():
+                print(f"    {baseline} on the same frames: {_cells(theirs)}")
     return 0
