@@ -80,6 +80,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "with std > 0.03 x mean emptied); needs --model with dropout; learned --compare models "
                         "get it too, parameter-free baselines are scored as they are")
     p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N >= 1 scans (sorted)")
+    p.add_argument("--batch", type=int, default=None, metavar="B",
+                   help="frames per forward pass (default 4 on CUDA, 1 on the CPU, where batching measured no gain)")
     p.add_argument("--columns", type=int, default=None,
                    help="float32 values per point in raw .bin scans (default 4; 5 for VLP-16/Ouster/nuScenes files)")
     p.add_argument("--overwrite", action="store_true", help="replace the results of an earlier evaluation in --out")
@@ -94,11 +96,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def predict(upsampler: Upsampler, gt: torch.Tensor, mc_samples: int = 0) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Raw prediction ``(H, W)`` metres from the measured rows of ``gt`` ``(H, W)`` metres (on the model's
-    device): no 2-80 m window and no copy-back of measured rows, since the protocol applies both after MAE; plus
-    the MC-dropout std ``(H, W)`` metres (None without MC)."""
+    """Raw prediction ``(H, W)`` metres from the measured rows of ``gt`` ``(H, W)`` metres (or ``(B, H, W)`` ->
+    ``(B, H, W)``, one forward pass for the batch; on the model's device): no 2-80 m window and no copy-back of
+    measured rows, since the protocol applies both after MAE; plus the MC-dropout std in metres (None without
+    MC)."""
     low = downsample(gt, upsampler.factor, upsampler.offset)
-    pred, std = upsampler.predict_raw(low[None], mc_samples=mc_samples)
+    pred, std = upsampler.predict_raw(low if low.ndim == 3 else low[None], mc_samples=mc_samples)
+    if gt.ndim == 3:
+        return pred, std
     return pred[0], None if std is None else std[0]
 
 
@@ -261,15 +266,31 @@ def capture_frames(capture: Capture, sensor: Sensor, limit: int | None = None) -
 def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sensor, protocols: tuple[str, ...],
           *, device: str, mc_samples: int, voxel_size: float, bins: dict[str, tuple[float, float]],
           surface: dict[str, SurfaceStats] | None = None, failed: dict[str, str] | None = None,
-          total: int | None = None) -> list[tuple[str, str, str, dict[str, float]]]:
+          total: int | None = None, batch: int = 1) -> list[tuple[str, str, str, dict[str, float]]]:
     """``(model, protocol, frame name, metrics)`` for every frame (:data:`Frame`), model and protocol.
+
+    Frames go through each model ``batch`` at a time (one forward pass; frames of another shape than the batch's
+    first start a new batch); the scores are those of one frame at a time, in the same order (with MC dropout,
+    of other random draws).
 
     ``mc_samples`` applies to the first model and every learned one (baselines are deterministic). With
     ``surface`` (``{model: SurfaceStats}``, filled in here), each model's raw prediction is also pooled by
     surface class (:mod:`flashsr.surface`; once per frame, whatever the protocols). A scan that cannot be read,
     or that is another sensor's (:func:`flashsr.projection.check_sensor_fit`), raises; with ``failed`` it is
     recorded there (``{name: reason}``), announced on stdout, and the evaluation goes on."""
-    scores = []
+    scores: list[tuple[str, str, str, dict[str, float]]] = []
+    pending: list[tuple[str, torch.Tensor]] = []
+
+    def flush() -> None:
+        gts = torch.stack([gt for _, gt in pending])
+        # MC dropout for the first model and every learned one; parameter-free baselines are deterministic
+        preds = {name: predict(up, gts, mc_samples if i == 0 or is_learned(up.model) else 0)[0]
+                 for i, (name, up) in enumerate(upsamplers.items())}
+        for k, (frame, gt) in enumerate(pending):
+            _score_frame(frame, gt, {name: p[k] for name, p in preds.items()}, upsamplers, sensor, protocols,
+                         voxel_size, bins, surface, scores)
+        pending.clear()
+
     for frame, load in tqdm(frames, desc="evaluate", unit="frame", total=total, disable=None):
         try:
             gt = torch.from_numpy(load()).to(device)
@@ -279,24 +300,36 @@ def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sen
             failed[frame] = first_line(e)
             tqdm.write(f"skipped {failed[frame]}")
             continue
-        classes = {}  # (factor, offset) -> surface classes of this frame, shared by models that keep the same rows
-        for i, (name, upsampler) in enumerate(upsamplers.items()):
-            # MC dropout for the first model and every learned one; parameter-free baselines are deterministic
-            mc = mc_samples if i == 0 or is_learned(upsampler.model) else 0
-            pred, _ = predict(upsampler, gt, mc)
-            for protocol in protocols:
-                try:
-                    metrics = evaluate_frame(pred, gt, sensor, protocol, upsampler.factor, voxel_size=voxel_size,
-                                             bins=bins)
-                except ValueError as e:  # a NaN prediction: the model is broken, not the scan
-                    raise WorkError(f"{frame}, model {name}: {first_line(e)}") from e
-                scores.append((name, protocol, frame, metrics))
-            if surface is not None:
-                rows = (upsampler.factor, upsampler.offset)
-                if rows not in classes:
-                    classes[rows] = surface_classes(gt, *rows)
-                surface.setdefault(name, SurfaceStats()).add(pred, gt, *rows, classes=classes[rows])
+        if pending and gt.shape != pending[0][1].shape:
+            flush()
+        pending.append((frame, gt))
+        if len(pending) == batch:
+            flush()
+    if pending:
+        flush()
     return scores
+
+
+def _score_frame(frame: str, gt: torch.Tensor, preds: dict[str, torch.Tensor], upsamplers: dict[str, Upsampler],
+                 sensor: Sensor, protocols: tuple[str, ...], voxel_size: float, bins: dict[str, tuple[float, float]],
+                 surface: dict[str, SurfaceStats] | None, scores: list) -> None:
+    """Append the metrics of one frame's raw predictions ``{model: (H, W)}`` to ``scores`` (and pool them by
+    surface class)."""
+    classes = {}  # (factor, offset) -> surface classes of this frame, shared by models that keep the same rows
+    for name, upsampler in upsamplers.items():
+        pred = preds[name]
+        for protocol in protocols:
+            try:
+                metrics = evaluate_frame(pred, gt, sensor, protocol, upsampler.factor, voxel_size=voxel_size,
+                                         bins=bins)
+            except ValueError as e:  # a NaN prediction: the model is broken, not the scan
+                raise WorkError(f"{frame}, model {name}: {first_line(e)}") from e
+            scores.append((name, protocol, frame, metrics))
+        if surface is not None:
+            rows = (upsampler.factor, upsampler.offset)
+            if rows not in classes:
+                classes[rows] = surface_classes(gt, *rows)
+            surface.setdefault(name, SurfaceStats()).add(pred, gt, *rows, classes=classes[rows])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -305,6 +338,8 @@ def run(args: argparse.Namespace) -> int:
     if not models:
         raise UsageError("give --model and/or --compare")
     check_at_least("--limit", args.limit, 1)
+    check_at_least("--batch", args.batch, 1)
+    batch = args.batch or (4 if args.device.startswith("cuda") else 1)
     check_at_least("--mc-samples", args.mc_samples, 0)
     check_at_least("--voxel-size", args.voxel_size, 0, strict=True)
     check_columns(args.columns)
@@ -338,7 +373,8 @@ def run(args: argparse.Namespace) -> int:
     surface: dict[str, SurfaceStats] = {}
     failed: dict[str, str] = {}
     scores = score(upsamplers, frames, sensor, protocols, device=args.device, mc_samples=args.mc_samples,
-                   voxel_size=args.voxel_size, bins=bins, surface=surface, failed=failed, total=total)
+                   voxel_size=args.voxel_size, bins=bins, surface=surface, failed=failed, total=total,
+                   batch=batch)
     n_frames = len({f for _, _, f, _ in scores}) + len(failed)
     if len(failed) == n_frames:
         raise WorkError(f"none of the {n_frames} scan(s) could be scored (listed above); nothing written")

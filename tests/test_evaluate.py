@@ -217,3 +217,24 @@ def test_mae_is_taken_on_the_raw_prediction_of_a_learned_model(tmp_path):
     finished = torch.from_numpy(up.finish(low.numpy(), raw).range)
     assert metrics["mae"] == pytest.approx(evaluate_frame(raw[0], gt_t, sensor, "tulip", 4)["mae"], rel=1e-6)
     assert evaluate_frame(finished[0], gt_t, sensor, "tulip", 4)["mae"] < 0.9 * metrics["mae"]  # tells them apart
+
+
+def test_batched_scores_equal_one_frame_at_a_time(real_data):
+    """score(batch=B) runs B frames per forward pass and gives the scores of batch=1, in the same order; frames
+    of another shape start a new batch."""
+    from flashsr.evaluate import scan_frames, score
+    from flashsr.infer import Upsampler
+    from flashsr.metrics import DEFAULT_BINS
+    from flashsr.sensors import get_sensor
+
+    sensor = get_sensor("kitti-tulip")
+    files = sorted((real_data / "kitti-hdl64").glob("*.bin"))[:3]
+    ups = {"learned": Upsampler.from_name("tulip_tiny", random_weights=True), "bilinear_skip":
+           Upsampler.load("bilinear_skip")}
+    runs = {b: score(ups, scan_frames(files, files[0].parent, sensor), sensor, ("tulip",), device="cpu",
+                     mc_samples=0, voxel_size=0.1, bins=DEFAULT_BINS, batch=b) for b in (1, 2)}
+    assert [r[:3] for r in runs[1]] == [r[:3] for r in runs[2]] and len(runs[1]) == 6
+    for (_, _, _, one), (_, _, _, two) in zip(runs[1], runs[2]):
+        assert one.keys() == two.keys()
+        for k in one:
+            assert one[k] == pytest.approx(two[k], rel=1e-5, abs=1e-6, nan_ok=True), k

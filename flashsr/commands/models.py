@@ -25,8 +25,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"no registered or shipped model matches {args.pattern!r}; `flashsr models` lists them all")
     for name in names:
         n = sum(p.numel() for p in create_model(name).parameters())
-        shipped = "  [shipped weights]" if name in shipped_models() else ""
-        print(f"{name:24s} {n:>12,d} parameters{shipped}")
+        tag = "  [shipped weights]" if name in shipped_models() else ""
+        print(f"{name:24s} {n:>12,d} parameters{tag}")
     if not shipped:
         return 0
     print(f"\nshipped weights (Upsampler.load(NAME), create_model(NAME, pretrained=True), --model NAME); "
