@@ -37,18 +37,18 @@ from tqdm import tqdm
 
 from flashsr import __version__
 from flashsr.commands._errors import (check_at_least, check_columns, check_device, check_input, check_results_dir,
-                                      first_line, load_sensor, load_upsampler)
+                                      first_line, load_capture, load_sensor, load_upsampler)
 from flashsr.data import find_scans, load_range_image
 from flashsr.errors import UsageError, WorkError
 from flashsr.infer import Upsampler
-from flashsr.io import ScanFileError, output_name, write_text_atomic
+from flashsr.io import ScanFileError, write_text_atomic
 from flashsr.models import is_learned
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.models.interpolate import BASELINES
 from flashsr.metrics import DEFAULT_BINS, PROTOCOLS, RANGE_WINDOW, aggregate, check_bins, evaluate_frame, metric_name
 from flashsr.projection import downsample
 from flashsr.sensors import Sensor
-from flashsr.sources import Capture, CaptureError, is_capture, open_capture, rotation_image
+from flashsr.sources import Capture, is_capture, rotation_image, rotation_name
 from flashsr.surface import CLASSES, EDGE_MIN, SMOOTH_MAX, WITHIN_FRACTION, SurfaceStats, surface_classes
 
 #: What ``--out`` receives; an earlier evaluation's files are replaced only with ``--overwrite``.
@@ -258,9 +258,8 @@ def scan_frames(files: list[Path], root: Path, sensor: Sensor, columns: int | No
 
 def capture_frames(capture: Capture, sensor: Sensor, limit: int | None = None) -> Iterator[Frame]:
     """The complete rotations of a capture (decoded as they are scored), the first ``limit`` of them."""
-    stem = output_name(capture.path, "")
     for rot in itertools.islice(capture, limit):
-        yield f"{stem}_r{rot.index:06d}", lambda rot=rot: rotation_image(rot, sensor)
+        yield rotation_name(capture.path, rot), lambda rot=rot: rotation_image(rot, sensor)
 
 
 def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sensor, protocols: tuple[str, ...],
@@ -351,10 +350,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise UsageError(f"--bins: {first_line(e)}") from None
     if is_capture(args.data):  # the capture says its sensor; --sensor only names a Velodyne model it does not say
-        try:
-            capture = open_capture(args.data, sensor=args.sensor)
-        except CaptureError as e:
-            raise UsageError(first_line(e)) from None
+        capture = load_capture(args.data, sensor=args.sensor)
         upsamplers, sensor = load_upsamplers(models, args.device, capture.sensor, args.edge_filter)
         frames, total = capture_frames(capture, sensor, args.limit), None
     else:

@@ -15,7 +15,7 @@ import pytest
 from flashsr.data import find_scans
 from flashsr.projection import point_rows
 from flashsr.sensors import get_sensor
-from flashsr.sources import (CaptureError, DecodeStats, find_metadata, is_capture, iter_scans, open_capture,
+from flashsr.sources import (CaptureError, DecodeStats, find_metadata, is_capture, open_capture, rotation_name,
                              ouster, velodyne)
 
 pytestmark = pytest.mark.real
@@ -159,18 +159,13 @@ def test_bad_inputs_give_one_clear_error(real_data, tmp_path):
         open_capture(real_data / "velodyne-vlp16" / "vlp16_example_frame0.bin")
 
 
-def test_captures_are_not_scans_but_iter_scans_names_rotations(real_data, tmp_path):
+def test_captures_are_not_scans_and_their_rotations_are_named_by_index(real_data, tmp_path):
     assert is_capture("A.PCAP") and not is_capture("a.bin")
     assert not [p for p in find_scans(real_data / "pcap") if is_capture(p)]
-    shutil.copy(real_data / "pcap" / "velodyne_example.pcap", tmp_path / "drive.pcap")
-    ref = np.fromfile(real_data / "velodyne-vlp16" / "vlp16_example_frame0.bin", dtype=np.float32).reshape(-1, 5)
-    ref[:, :4].tofile(tmp_path / "plain.bin")  # a KITTI-style x, y, z, intensity scan
-    got = list(iter_scans(tmp_path))
-    assert [name for name, _, _ in got] == ["drive_r000000", "plain"]
-    (_, pts, rot), (_, plain, none) = got
-    assert pts.shape == (29027, 5) and rot.index == 0 and none is None and plain.shape == (29027, 4)
-    np.testing.assert_array_equal(pts[:, :4], plain)
-    assert [n for n, _, _ in iter_scans(tmp_path / "plain.bin")] == ["plain"]
+    shutil.copy(real_data / "pcap" / "hdl32_example.pcap", tmp_path / "drive.pcap")
+    capture = open_capture(tmp_path / "drive.pcap")
+    names = [rotation_name(capture.path, rot) for rot in capture]
+    assert names == [f"drive_r{i:06d}" for i in range(5)]
 
 
 def test_hdl64e_without_calibration_in_the_stream_is_refused(real_data):

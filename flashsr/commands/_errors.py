@@ -14,6 +14,7 @@ from flashsr.sensors import SENSORS, Sensor, get_sensor
 
 if TYPE_CHECKING:
     from flashsr.infer import Upsampler
+    from flashsr.sources import Capture
 
 SCAN_FORMATS = ", ".join(SCAN_SUFFIXES[:1] + (".pcd.bin",) + SCAN_SUFFIXES[1:])
 
@@ -127,6 +128,18 @@ def check_device(spec: str) -> str:
         raise UsageError(f"--device {spec}: {e}") from None
     return spec
 
+
+
+def load_capture(path: "str | Path", **kwargs) -> "Capture":
+    """:func:`flashsr.sources.open_capture` (``sensor=``, ``metadata=``) with a capture that cannot be opened (no
+    such file, truncated, not a pcap, no Ouster metadata, a Velodyne model the packets do not say) as a
+    :class:`UsageError` naming the file."""
+    from flashsr.sources import CaptureError, open_capture
+
+    try:
+        return open_capture(path, **kwargs)
+    except CaptureError as e:
+        raise UsageError(first_line(e)) from None
 
 
 def load_upsampler(spec: str, **kwargs) -> "Upsampler":

@@ -16,14 +16,14 @@ from pathlib import Path
 import torch
 
 from flashsr.commands._errors import (UsageError, check_at_least, check_columns, check_device, check_input,
-                                      check_out_file, first_line, load_sensor)
+                                      check_out_file, first_line, load_capture, load_sensor)
 from flashsr.data.dataset import load_range_image
 from flashsr.evaluate import load_upsamplers, predict
 from flashsr.io import same_file
 from flashsr.metrics import PROTOCOLS, evaluate_frame
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.projection import downsample
-from flashsr.sources import CaptureError, is_capture, open_capture, rotation_image
+from flashsr.sources import CaptureError, is_capture, rotation_image
 from flashsr.surface import format_medians, surface_classes, surface_stats
 
 
@@ -80,10 +80,10 @@ def run(args: argparse.Namespace) -> int:
 
     rotation = None
     if is_capture(args.scan):  # the capture says its sensor; --sensor only names a Velodyne model it does not say
+        capture = load_capture(args.scan, sensor=args.sensor)
         try:
-            capture = open_capture(args.scan, sensor=args.sensor)
             rotation = next(itertools.islice(capture, args.rotation, None), None)
-        except CaptureError as e:
+        except CaptureError as e:  # a packet problem found while decoding
             raise UsageError(first_line(e)) from None
         if rotation is None:
             raise UsageError(f"--rotation {args.rotation}: {args.scan} has {capture.rotations_total} complete "

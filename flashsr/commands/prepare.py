@@ -10,9 +10,9 @@ import sys
 from pathlib import Path
 
 from flashsr.commands._errors import (UsageError, WorkError, check_columns, check_input, check_out_dir, first_line,
-                                      load_sensor)
+                                      load_capture, load_sensor)
 from flashsr.data.prepare import PrepareRefused, prepare, prepare_capture
-from flashsr.sources import CaptureError, is_capture, open_capture
+from flashsr.sources import CaptureError, is_capture
 from flashsr.sensors import DEFAULT_SENSOR
 
 
@@ -34,12 +34,12 @@ def run(args: argparse.Namespace) -> int:
     check_columns(args.columns)
     try:
         if capture:  # the capture says its sensor; --sensor only names a Velodyne model it does not say
-            result = prepare_capture(open_capture(args.input_dir, sensor=args.sensor), args.out,
+            result = prepare_capture(load_capture(args.input_dir, sensor=args.sensor), args.out,
                                      progress=sys.stderr.isatty())
         else:
             result = prepare(args.input_dir, args.out, load_sensor(args.sensor or DEFAULT_SENSOR),
                              columns=args.columns, progress=sys.stderr.isatty())
-    except (PrepareRefused, CaptureError) as e:
+    except (PrepareRefused, CaptureError) as e:  # CaptureError: a packet problem found while decoding
         raise UsageError(str(e)) from None
     except OSError as e:
         raise WorkError(f"prepare into {args.out} failed: {first_line(e)}") from None

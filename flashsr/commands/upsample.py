@@ -16,12 +16,12 @@ from tqdm import tqdm
 
 from flashsr.batch import plan_outputs, upsample_files
 from flashsr.commands._errors import (UsageError, WorkError, check_at_least, check_columns, check_device,
-                                      check_out_dir, first_line, load_sensor, load_upsampler)
+                                      check_out_dir, first_line, load_capture, load_sensor, load_upsampler)
 from flashsr.infer import SensorMismatch, Upsampler, target_sensor
 from flashsr.io import output_name, write_scan
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.sensors import Sensor
-from flashsr.sources import CaptureError, is_capture, open_capture
+from flashsr.sources import CaptureError, is_bag, is_capture, rotation_name
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -65,13 +65,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _kind(path: str) -> str:
-    """``"bag"`` (a ROS 1 ``.bag``, a ROS 2 bag folder or a file in one; checked without importing rosbags),
-    ``"capture"`` (``.pcap``) or ``"scans"``."""
-    p = Path(path)
-    if p.suffix == ".bag" or (p / "metadata.yaml").is_file() or (
-            p.suffix in (".db3", ".mcap", ".yaml") and (p.parent / "metadata.yaml").is_file()):
-        return "bag"
-    return "capture" if is_capture(p) else "scans"
+    """``"bag"`` (:func:`flashsr.sources.is_bag`), ``"capture"`` (``.pcap``) or ``"scans"``."""
+    return "bag" if is_bag(path) else "capture" if is_capture(path) else "scans"
 
 
 def _check_options(args: argparse.Namespace) -> None:
@@ -133,10 +128,7 @@ def _run_captures(args: argparse.Namespace) -> int:
     _check_options(args)
     out = Path(args.out)
     check_out_dir(out)
-    try:
-        captures = [open_capture(p, sensor=args.sensor, metadata=args.metadata) for p in args.inputs]
-    except CaptureError as e:
-        raise UsageError(first_line(e)) from None
+    captures = [load_capture(p, sensor=args.sensor, metadata=args.metadata) for p in args.inputs]
     stems = [output_name(c.path, "") for c in captures]
     if len(set(stems)) < len(stems):
         raise UsageError(f"two captures have the same name ({', '.join(stems)}); their outputs would collide")
@@ -158,7 +150,7 @@ def _run_captures(args: argparse.Namespace) -> int:
 
         try:
             for rot in capture:
-                path = out / f"{stem}_r{rot.index:06d}.{args.format}"
+                path = out / f"{rotation_name(capture.path, rot)}.{args.format}"
                 if path.exists() and not args.overwrite:
                     skipped += 1
                     continue

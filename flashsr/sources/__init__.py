@@ -25,6 +25,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from flashsr.io import ScanFileError
 from flashsr.sensors import Sensor
 
 CAPTURE_SUFFIXES = (".pcap",)
@@ -32,12 +33,9 @@ _PCAP_MAGICS = {b"\xd4\xc3\xb2\xa1": "<", b"\xa1\xb2\xc3\xd4": ">", b"\x4d\x3c\x
 _PCAPNG_MAGIC = b"\x0a\x0d\x0d\x0a"
 
 
-class CaptureError(ValueError):
-    """A capture that cannot be used; the message names the file and the problem."""
-
-    def __init__(self, path: "str | Path", problem: str):
-        super().__init__(f"{path}: {problem}")
-        self.path = Path(path)
+class CaptureError(ScanFileError):
+    """A capture that cannot be used; the message names the file and the problem (``CaptureError(path,
+    problem)``)."""
 
 
 @dataclass(frozen=True)
@@ -199,29 +197,26 @@ def open_capture(path: "str | Path", *, sensor: str | None = None,
         raise CaptureError(path, str(e)) from None
 
 
-def iter_scans(path: "str | Path", sensor: str | None = None
-               ) -> Iterator[tuple[str, np.ndarray, Rotation | None]]:
-    """Scans under ``path`` by name: ``(name, points (N, >=3) float32, rotation or None)``.
+def rotation_name(path: "str | Path", rot: Rotation) -> str:
+    """The name of a capture's rotation as a scan: ``<capture stem>_r<index, 6 digits>`` (``drive_r000012``)."""
+    from flashsr.io import output_name
 
-    A capture yields each complete rotation as ``<stem>_r000123`` (its index) with its ``(N, 5)`` points; a plain
-    scan file (:func:`flashsr.io.read_scan`) yields itself (name = its output stem, rotation None); a folder yields
-    every scan file and capture in it (hidden ones skipped), in sorted path order. ``sensor`` is passed to
-    :func:`open_capture` for captures (plain scans ignore it).
-    """
-    from flashsr.data.layouts import find_scans
-    from flashsr.io import output_name, read_scan
+    return f"{output_name(path, '')}_r{rot.index:06d}"
 
-    root = Path(path)
-    files = [root] if root.is_file() else find_scans(root) + [
-        p for p in root.rglob("*") if p.is_file() and is_capture(p)
-        and not any(part.startswith(".") for part in p.relative_to(root).parts)]
-    for file in sorted(files):
-        if is_capture(file):
-            stem = output_name(file, "")
-            for rot in open_capture(file, sensor=sensor):
-                yield f"{stem}_r{rot.index:06d}", rot.points, rot
-        else:
-            yield output_name(file, ""), read_scan(file), None
+
+def bag_root(path: "str | Path") -> Path:
+    """The path rosbags opens: a ``.bag`` file, or the folder of a ROS 2 bag (given as it or a file inside it)."""
+    path = Path(path)
+    if path.is_file() and (path.parent / "metadata.yaml").is_file() and path.suffix in (".db3", ".mcap", ".yaml"):
+        return path.parent
+    return path
+
+
+def is_bag(path: "str | Path") -> bool:
+    """True for a ROS 1 ``.bag`` path (existing or not, so that a missing one is reported as a bag) or a ROS 2
+    bag folder (or a file inside one); decided without importing rosbags."""
+    root = bag_root(path)
+    return root.suffix == ".bag" or (root.is_dir() and (root / "metadata.yaml").is_file())
 
 
 def rotation_image(rot: Rotation, sensor: Sensor | None = None) -> np.ndarray:

@@ -61,8 +61,9 @@ from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 from rosbags.rosbag2 import Writer as Ros2Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from flashsr.io import same_file
+from flashsr.io import ScanFileError, same_file
 from flashsr.sensors import Sensor, get_sensor
+from flashsr.sources import bag_root
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 VELODYNE_SCAN = "velodyne_msgs/msg/VelodyneScan"
@@ -85,12 +86,8 @@ _READ_ERRORS = (AnyReaderError, Ros1ReaderError, Ros2ReaderError, sqlite3.Error,
                 KeyError, IndexError, AssertionError)
 
 
-class BagError(ValueError):
-    """A bag that cannot be used; the message names the bag and the problem."""
-
-    def __init__(self, path: "str | Path", problem: str):
-        super().__init__(f"{path}: {problem}")
-        self.path = Path(path)
+class BagError(ScanFileError):
+    """A bag that cannot be used; the message names the bag and the problem (``BagError(path, problem)``)."""
 
 
 @dataclass(frozen=True)
@@ -136,14 +133,6 @@ class BagReport:
 
 # --- opening ------------------------------------------------------------------------------------------------------
 
-def bag_root(path: "str | Path") -> Path:
-    """The path rosbags opens: a ``.bag`` file, or the folder of a ROS 2 bag (given as it or a file inside it)."""
-    path = Path(path)
-    if path.is_file() and (path.parent / "metadata.yaml").is_file() and path.suffix in (".db3", ".mcap", ".yaml"):
-        return path.parent
-    return path
-
-
 def bag_format(path: "str | Path") -> BagFormat:
     """``"ros1"``, ``"sqlite3"`` or ``"mcap"``; raises :class:`BagError` for a path that is no bag."""
     root = bag_root(path)
@@ -159,12 +148,6 @@ def bag_format(path: "str | Path") -> BagFormat:
         if f.read(13) != b"#ROSBAG V2.0\n":
             raise BagError(root, "not a ROS 1 bag (no '#ROSBAG V2.0' signature)")
     return "ros1"
-
-
-def is_bag(path: "str | Path") -> bool:
-    """True for a ROS 1 ``.bag`` file or a ROS 2 bag folder (or a file inside one)."""
-    root = bag_root(path)
-    return (root.is_dir() and (root / "metadata.yaml").is_file()) or (root.is_file() and root.suffix == ".bag")
 
 
 def _typestore():
@@ -437,7 +420,23 @@ def _ros1_compression(reader: AnyReader) -> str:
     return Header.read(bag.bio, RecordType.CHUNK).get_string("compression")
 
 
-class _Ros1Out:
+class _RosbagsOut:
+    """What the two rosbags writers share: clouds on a new connection, raw messages written as they are."""
+
+    writer: "Ros1Writer | Ros2Writer"
+    store: object
+
+    def cloud(self, topic: str) -> Connection:
+        return self.writer.add_connection(topic, POINTCLOUD2, typestore=self.store)
+
+    def write(self, conn: Connection, timestamp: int, raw: bytes) -> None:
+        self.writer.write(conn, timestamp, raw)
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class _Ros1Out(_RosbagsOut):
     """ROS 1 bag writer copying connections as they are (definition, md5, caller id, latching) and the input's
     chunk compression."""
 
@@ -459,20 +458,11 @@ class _Ros1Out:
                                                          latching=ext.latching)
         return self.added[key]
 
-    def cloud(self, topic: str) -> Connection:
-        return self.writer.add_connection(topic, POINTCLOUD2, typestore=self.store)
-
     def serialize(self, msg) -> bytes:
         return bytes(self.store.serialize_ros1(msg, POINTCLOUD2))
 
-    def write(self, conn: Connection, timestamp: int, raw: bytes) -> None:
-        self.writer.write(conn, timestamp, raw)
 
-    def close(self) -> None:
-        self.writer.close()
-
-
-class _SqliteOut:
+class _SqliteOut(_RosbagsOut):
     """ROS 2 sqlite3 bag writer (rosbags, metadata v8), keeping QoS profiles and message compression."""
 
     def __init__(self, path: Path, reader: AnyReader):
@@ -494,17 +484,8 @@ class _SqliteOut:
                                           serialization_format=conn.ext.serialization_format,
                                           offered_qos_profiles=conn.ext.offered_qos_profiles)
 
-    def cloud(self, topic: str) -> Connection:
-        return self.writer.add_connection(topic, POINTCLOUD2, typestore=self.store)
-
     def serialize(self, msg) -> bytes:
         return bytes(self.store.serialize_cdr(msg, POINTCLOUD2))
-
-    def write(self, conn: Connection, timestamp: int, raw: bytes) -> None:
-        self.writer.write(conn, timestamp, raw)
-
-    def close(self) -> None:
-        self.writer.close()
 
 
 class _McapOut:
