@@ -18,16 +18,21 @@ from __future__ import annotations
 
 import os
 import warnings
-from collections import Counter
+from collections import Counter, deque
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
+from functools import partial
 from typing import Callable, Sequence
 
+import numpy as np
+
 from flashsr.data.layouts import find_scans
-from flashsr.infer import Upsampler
+from flashsr.infer import Upsampler, keep_rows, merge_points
 from flashsr.io import ScanFileError, output_name, read_scan, write_scan
-from flashsr.projection import check_sensor_fit
-from flashsr.sensors import get_sensor
+from flashsr.parallel import lookahead, prefetch, worker_pool
+from flashsr.projection import check_sensor_fit, project
+from flashsr.sensors import Sensor, get_sensor
 
 Pair = tuple[Path, Path]
 
@@ -81,47 +86,97 @@ class BatchReport:
     failed: list[tuple[Path, str]] = field(default_factory=list)
 
 
-def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 4, columns: int | None = None,
-                   overwrite: bool = False, on_message: Callable[[str], None] = print,
-                   on_progress: Callable[[int], None] | None = None, **upsample_kwargs) -> BatchReport:
-    """Read, up-sample (``batch`` frames per forward) and write every pair whose output does not exist yet
-    (every pair with ``overwrite``).
+def _read(src: Path, *, columns: int | None, fit: Sensor, sensor: Sensor, drop_beams: int | None, factor: int,
+          offset: int) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """One input, ready for the model: its low-res points ``(N, C)``, their ``(h, W)`` range image in metres and
+    the reader's warnings (run in a worker with ``workers > 0``)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        points = read_scan(src, columns=columns)
+    check_sensor_fit(points, fit, src)
+    if drop_beams:
+        points = keep_rows(points, sensor, factor, offset)
+    image = project(points, sensor.low_res(factor, offset)).range
+    return points, image, [str(w.message) for w in caught]
 
-    Unreadable or unwritable files, and scans whose points do not fit the sensor (another sensor's scan,
-    :func:`flashsr.projection.check_sensor_fit`: the high-res sensor with ``drop_beams``, else its low-res rows),
-    are skipped, recorded in the report and announced with ``on_message("skipped ...")``; reader warnings (e.g.
-    NaN points dropped) go to ``on_message`` too. ``upsample_kwargs`` go to :meth:`Upsampler.upsample_batch`
-    (``sensor``, ``drop_beams``, ``mc_samples``, ``with_std``, ...).
+
+def _write(dst: Path, points: np.ndarray, range_m: np.ndarray, std: np.ndarray | None, *, sensor: Sensor,
+           factor: int, offset: int, overwrite: bool) -> Path:
+    """Merge one prediction with its input points and write it atomically (run in a worker with ``workers > 0``)."""
+    return write_scan(dst, merge_points(points, range_m, std, sensor, factor, offset), overwrite=overwrite)
+
+
+def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 4, columns: int | None = None,
+                   overwrite: bool = False, sensor: "Sensor | str | dict | None" = None,
+                   drop_beams: int | None = None, mc_samples: int = 0, max_rel_std: float = 0.03,
+                   with_std: bool = False, workers: int = 0, on_message: Callable[[str], None] = print,
+                   on_progress: Callable[[int], None] | None = None) -> BatchReport:
+    """Read, up-sample (``batch`` frames per forward) and write every pair whose output does not exist yet
+    (every pair with ``overwrite``); the outputs are those of :meth:`Upsampler.upsample_batch` with the same
+    ``sensor``, ``drop_beams``, ``mc_samples``, ``max_rel_std`` and ``with_std``.
+
+    With ``workers > 0`` (:mod:`flashsr.parallel`) reading, projecting, merging and writing run in that many
+    worker processes while the model runs here. Unreadable or unwritable files, and scans whose points do not fit
+    the sensor (another sensor's scan, :func:`flashsr.projection.check_sensor_fit`: the high-res sensor with
+    ``drop_beams``, else its low-res rows), are skipped, recorded in the report and announced with
+    ``on_message("skipped ...")``; reader warnings (e.g. NaN points dropped) go to ``on_message`` too.
+    ``on_progress(n)`` is called as inputs are done.
     """
+    if with_std and not mc_samples:
+        raise ValueError("with_std needs mc_samples > 0")
+    if drop_beams and drop_beams != upsampler.factor:
+        raise ValueError(f"drop_beams={drop_beams} but the model up-samples by {upsampler.factor}")
     report = BatchReport(skipped=[dst for _, dst in pairs if not overwrite and dst.exists()])
     pairs = [(src, dst) for src, dst in pairs if overwrite or not dst.exists()]
-    sensor = get_sensor(upsample_kwargs.get("sensor") or upsampler.sensor)
-    fit = sensor if upsample_kwargs.get("drop_beams") else sensor.low_res(upsampler.factor, upsampler.offset)
+    sensor = get_sensor(sensor or upsampler.sensor)
+    if sensor.beams % upsampler.factor:
+        raise ValueError(f"sensor {sensor.name!r} has {sensor.beams} beams, not divisible by {upsampler.factor}")
+    geometry = dict(sensor=sensor, factor=upsampler.factor, offset=upsampler.offset)
+    fit = sensor if drop_beams else sensor.low_res(upsampler.factor, upsampler.offset)
+    progress = on_progress or (lambda n: None)
 
     def fail(path: Path, reason: str) -> None:
         report.failed.append((path, reason))
         on_message(f"skipped {reason}")
 
-    for start in range(0, len(pairs), batch):
-        chunk, frames = [], []
-        for src, dst in pairs[start:start + batch]:
+    writes: deque[tuple[Path, Path, Future]] = deque()
+
+    def collect(keep: int) -> None:
+        while len(writes) > keep:
+            src, dst, future = writes.popleft()
             try:
-                with warnings.catch_warnings(record=True) as caught:
-                    warnings.simplefilter("always")
-                    points = read_scan(src, columns=columns)
-                check_sensor_fit(points, fit, src)
-                frames.append(points)
-                chunk.append((src, dst))
-            except (ScanFileError, OSError) as e:
-                fail(src, str(e))
-            for w in caught:
-                on_message(f"warning: {w.message}")
-        outputs = upsampler.upsample_batch(frames, batch=batch, **upsample_kwargs) if frames else []
-        for (src, dst), points in zip(chunk, outputs):
-            try:
-                report.written.append(write_scan(dst, points, overwrite=overwrite))
+                report.written.append(future.result())
             except OSError as e:
                 fail(src, f"cannot write {dst}: {e}")
-        if on_progress:
-            on_progress(len(pairs[start:start + batch]))
+            progress(1)
+
+    def run(chunk: list[tuple[Path, Path, np.ndarray, np.ndarray]]) -> None:
+        pred = upsampler.predict(np.stack([image for *_, image in chunk]), mc_samples=mc_samples,
+                                 max_rel_std=max_rel_std)
+        for i, (src, dst, points, _) in enumerate(chunk):
+            std = pred.std[i] if with_std else None
+            writes.append((src, dst, pool.submit(_write, dst, points, pred.range[i], std, overwrite=overwrite,
+                                                 **geometry)))
+        chunk.clear()
+        collect(ahead)
+
+    with worker_pool(workers) as pool:
+        ahead = lookahead(pool, workers)
+        read = partial(_read, columns=columns, fit=fit, drop_beams=drop_beams, **geometry)
+        chunk: list[tuple[Path, Path, np.ndarray, np.ndarray]] = []
+        for (src, dst), (_, future) in zip(pairs, prefetch(pool, read, [src for src, _ in pairs], ahead)):
+            try:
+                points, image, messages = future.result()
+            except (ScanFileError, OSError) as e:
+                fail(src, str(e))
+                progress(1)
+                continue
+            for message in messages:
+                on_message(f"warning: {message}")
+            chunk.append((src, dst, points, image))
+            if len(chunk) == batch:
+                run(chunk)
+        if chunk:
+            run(chunk)
+        collect(0)
     return report

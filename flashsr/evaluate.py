@@ -28,6 +28,9 @@ import json
 import math
 import itertools
 import subprocess
+from collections import deque
+from concurrent.futures import Future
+from functools import partial
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
@@ -45,6 +48,7 @@ from flashsr.io import ScanFileError, write_text_atomic
 from flashsr.models import is_learned
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.models.interpolate import BASELINES
+from flashsr.parallel import InlineExecutor, lookahead, prefetch, worker_pool
 from flashsr.metrics import DEFAULT_BINS, PROTOCOLS, RANGE_WINDOW, aggregate, check_bins, evaluate_frame, metric_name
 from flashsr.projection import downsample
 from flashsr.sensors import Sensor
@@ -82,6 +86,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N >= 1 scans (sorted)")
     p.add_argument("--batch", type=int, default=None, metavar="B",
                    help="frames per forward pass (default 4 on CUDA, 1 on the CPU, where batching measured no gain)")
+    p.add_argument("--workers", type=int, default=0, metavar="N",
+                   help="worker processes that load scans and compute metrics while the models run (default 0: all "
+                        "in this process)")
     p.add_argument("--columns", type=int, default=None,
                    help="float32 values per point in raw .bin scans (default 4; 5 for VLP-16/Ouster/nuScenes files)")
     p.add_argument("--overwrite", action="store_true", help="replace the results of an earlier evaluation in --out")
@@ -252,25 +259,30 @@ Frame = tuple[str, Callable[[], np.ndarray]]
 def scan_frames(files: list[Path], root: Path, sensor: Sensor, columns: int | None = None) -> list[Frame]:
     """The frames of scan files: each projected with ``sensor`` when loaded, refused when its points do not fit
     the sensor's field of view."""
-    return [(str(f.relative_to(root)), lambda f=f: load_range_image(f, sensor, columns=columns, check_fov=True))
+    return [(str(f.relative_to(root)), partial(load_range_image, f, sensor, columns=columns, check_fov=True))
             for f in files]
 
 
 def capture_frames(capture: Capture, sensor: Sensor, limit: int | None = None) -> Iterator[Frame]:
     """The complete rotations of a capture (decoded as they are scored), the first ``limit`` of them."""
     for rot in itertools.islice(capture, limit):
-        yield rotation_name(capture.path, rot), lambda rot=rot: rotation_image(rot, sensor)
+        yield rotation_name(capture.path, rot), partial(rotation_image, rot, sensor)
+
+
+def _load(frame: Frame) -> np.ndarray:
+    return frame[1]()
 
 
 def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sensor, protocols: tuple[str, ...],
           *, device: str, mc_samples: int, voxel_size: float, bins: dict[str, tuple[float, float]],
           surface: dict[str, SurfaceStats] | None = None, failed: dict[str, str] | None = None,
-          total: int | None = None, batch: int = 1) -> list[tuple[str, str, str, dict[str, float]]]:
+          total: int | None = None, batch: int = 1, workers: int = 0) -> list[tuple[str, str, str, dict[str, float]]]:
     """``(model, protocol, frame name, metrics)`` for every frame (:data:`Frame`), model and protocol.
 
     Frames go through each model ``batch`` at a time (one forward pass; frames of another shape than the batch's
     first start a new batch); the scores are those of one frame at a time, in the same order (with MC dropout,
-    of other random draws).
+    of other random draws). With ``workers > 0`` (:mod:`flashsr.parallel`) loading the frames and their metrics
+    run in that many worker processes while the models run here; the scores are the same.
 
     ``mc_samples`` applies to the first model and every learned one (baselines are deterministic). With
     ``surface`` (``{model: SurfaceStats}``, filled in here), each model's raw prediction is also pooled by
@@ -279,6 +291,15 @@ def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sen
     recorded there (``{name: reason}``), announced on stdout, and the evaluation goes on."""
     scores: list[tuple[str, str, str, dict[str, float]]] = []
     pending: list[tuple[str, torch.Tensor]] = []
+    queued: deque[tuple[str, str, str, Future]] = deque()  # metrics in flight, in the order of the scores
+
+    def collect(keep: int) -> None:
+        while len(queued) > keep:
+            name, protocol, frame, future = queued.popleft()
+            try:
+                scores.append((name, protocol, frame, future.result()))
+            except ValueError as e:  # a NaN prediction: the model is broken, not the scan
+                raise WorkError(f"{frame}, model {name}: {first_line(e)}") from e
 
     def flush() -> None:
         gts = torch.stack([gt for _, gt in pending])
@@ -286,49 +307,42 @@ def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sen
         preds = {name: predict(up, gts, mc_samples if i == 0 or is_learned(up.model) else 0)[0]
                  for i, (name, up) in enumerate(upsamplers.items())}
         for k, (frame, gt) in enumerate(pending):
-            _score_frame(frame, gt, {name: p[k] for name, p in preds.items()}, upsamplers, sensor, protocols,
-                         voxel_size, bins, surface, scores)
+            classes = {}  # (factor, offset) -> surface classes of this frame, shared by models that keep the same rows
+            for name, up in upsamplers.items():
+                pred = preds[name][k]
+                args = (pred, gt) if inline else (pred.cpu().numpy(), gt.cpu().numpy())
+                for protocol in protocols:
+                    queued.append((name, protocol, frame, pool.submit(
+                        evaluate_frame, *args, sensor, protocol, up.factor, voxel_size=voxel_size, bins=bins)))
+                if surface is not None:
+                    rows = (up.factor, up.offset)
+                    if rows not in classes:
+                        classes[rows] = surface_classes(gt, *rows)
+                    surface.setdefault(name, SurfaceStats()).add(pred, gt, *rows, classes=classes[rows])
         pending.clear()
+        collect(ahead * len(upsamplers) * len(protocols))
 
-    for frame, load in tqdm(frames, desc="evaluate", unit="frame", total=total, disable=None):
-        try:
-            gt = torch.from_numpy(load()).to(device)
-        except (ScanFileError, OSError) as e:
-            if failed is None:
-                raise
-            failed[frame] = first_line(e)
-            tqdm.write(f"skipped {failed[frame]}")
-            continue
-        if pending and gt.shape != pending[0][1].shape:
-            flush()
-        pending.append((frame, gt))
-        if len(pending) == batch:
-            flush()
-    if pending:
-        flush()
-    return scores
-
-
-def _score_frame(frame: str, gt: torch.Tensor, preds: dict[str, torch.Tensor], upsamplers: dict[str, Upsampler],
-                 sensor: Sensor, protocols: tuple[str, ...], voxel_size: float, bins: dict[str, tuple[float, float]],
-                 surface: dict[str, SurfaceStats] | None, scores: list) -> None:
-    """Append the metrics of one frame's raw predictions ``{model: (H, W)}`` to ``scores`` (and pool them by
-    surface class)."""
-    classes = {}  # (factor, offset) -> surface classes of this frame, shared by models that keep the same rows
-    for name, upsampler in upsamplers.items():
-        pred = preds[name]
-        for protocol in protocols:
+    with worker_pool(workers) as pool:
+        inline, ahead = isinstance(pool, InlineExecutor), lookahead(pool, workers)
+        loaded = prefetch(pool, _load, frames, ahead)
+        for (frame, _), image in tqdm(loaded, desc="evaluate", unit="frame", total=total, disable=None):
             try:
-                metrics = evaluate_frame(pred, gt, sensor, protocol, upsampler.factor, voxel_size=voxel_size,
-                                         bins=bins)
-            except ValueError as e:  # a NaN prediction: the model is broken, not the scan
-                raise WorkError(f"{frame}, model {name}: {first_line(e)}") from e
-            scores.append((name, protocol, frame, metrics))
-        if surface is not None:
-            rows = (upsampler.factor, upsampler.offset)
-            if rows not in classes:
-                classes[rows] = surface_classes(gt, *rows)
-            surface.setdefault(name, SurfaceStats()).add(pred, gt, *rows, classes=classes[rows])
+                gt = torch.from_numpy(image.result()).to(device)
+            except (ScanFileError, OSError) as e:
+                if failed is None:
+                    raise
+                failed[frame] = first_line(e)
+                tqdm.write(f"skipped {failed[frame]}")
+                continue
+            if pending and gt.shape != pending[0][1].shape:
+                flush()
+            pending.append((frame, gt))
+            if len(pending) == batch:
+                flush()
+        if pending:
+            flush()
+        collect(0)
+    return scores
 
 
 def run(args: argparse.Namespace) -> int:
@@ -338,6 +352,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("give --model and/or --compare")
     check_at_least("--limit", args.limit, 1)
     check_at_least("--batch", args.batch, 1)
+    check_at_least("--workers", args.workers, 0)
     batch = args.batch or (4 if args.device.startswith("cuda") else 1)
     check_at_least("--mc-samples", args.mc_samples, 0)
     check_at_least("--voxel-size", args.voxel_size, 0, strict=True)
@@ -370,7 +385,7 @@ def run(args: argparse.Namespace) -> int:
     failed: dict[str, str] = {}
     scores = score(upsamplers, frames, sensor, protocols, device=args.device, mc_samples=args.mc_samples,
                    voxel_size=args.voxel_size, bins=bins, surface=surface, failed=failed, total=total,
-                   batch=batch)
+                   batch=batch, workers=args.workers)
     n_frames = len({f for _, _, f, _ in scores}) + len(failed)
     if len(failed) == n_frames:
         raise WorkError(f"none of the {n_frames} scan(s) could be scored (listed above); nothing written")

@@ -325,8 +325,7 @@ class Upsampler:
         """Points of a high-res scan whose ``sensor`` row is in ``offset::k`` (a simulated low-res scan)."""
         if k != self.factor:
             raise ValueError(f"drop_beams={k} but the model up-samples by {self.factor}")
-        rows = point_rows(points, sensor)
-        return points[(rows >= 0) & (rows % k == self.offset)]
+        return keep_rows(points, sensor, k, self.offset)
 
     def upsample_batch(self, frames: Sequence[np.ndarray], *, sensor: "Sensor | str | dict | None" = None,
                        drop_beams: int | None = None, mc_samples: int = 0, max_rel_std: float = 0.03,
@@ -359,21 +358,37 @@ class Upsampler:
                                 max_rel_std=max_rel_std)
             for i, points in enumerate(chunk):
                 std = pred.std[i] if with_std else None
-                out.append(self._merge(points, pred.range[i], std, sensor))
+                out.append(self.merge_points(points, pred.range[i], std, sensor))
         return out
 
     def upsample(self, points: np.ndarray, **kwargs) -> np.ndarray:
         """Up-sample one scan; keyword arguments as in :meth:`upsample_batch`."""
         return self.upsample_batch([points], **kwargs)[0]
 
-    def _merge(self, points: np.ndarray, range_m: np.ndarray, std: np.ndarray | None, sensor: Sensor) -> np.ndarray:
-        """Input points followed by the points of the predicted (non-measured) rows of ``range_m (H, W)``."""
-        predicted = range_m.copy()
-        predicted[self.offset::self.factor] = 0.0
-        new = unproject(predicted, sensor)
-        extra = points.shape[1] - 3 + (std is not None)
-        new = np.concatenate([new, np.zeros((len(new), extra), np.float32)], axis=1)
-        if std is not None:
-            new[:, -1] = std[predicted > 0]
-            points = np.concatenate([points, np.zeros((len(points), 1), points.dtype)], axis=1)
-        return np.concatenate([points.astype(np.float32, copy=False), new])
+    def merge_points(self, points: np.ndarray, range_m: np.ndarray, std: np.ndarray | None,
+                     sensor: Sensor) -> np.ndarray:
+        """:func:`merge_points` with this model's factor and offset."""
+        return merge_points(points, range_m, std, sensor, self.factor, self.offset)
+
+
+def keep_rows(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0) -> np.ndarray:
+    """The points ``(N, C)`` of a high-res scan whose ``sensor`` row is in ``offset::factor`` (a low-res scan)."""
+    rows = point_rows(points, sensor)
+    return points[(rows >= 0) & (rows % factor == offset)]
+
+
+def merge_points(points: np.ndarray, range_m: np.ndarray, std: np.ndarray | None, sensor: Sensor, factor: int,
+                 offset: int = 0) -> np.ndarray:
+    """The low-res input ``points (N, C)`` bit-exactly, followed by the points of the predicted rows (all but
+    ``offset::factor``) of ``range_m (H, W)`` metres on ``sensor``, with zeros in the extra columns and the MC
+    ``std (H, W)`` metres appended as a last column when given: ``(N + P, C [+1])`` float32."""
+    predicted = range_m.copy()
+    predicted[offset::factor] = 0.0
+    new = unproject(predicted, sensor)
+    n, c = points.shape
+    out = np.zeros((n + len(new), c + (std is not None)), np.float32)
+    out[:n, :c] = points
+    out[n:, :3] = new
+    if std is not None:
+        out[n:, -1] = std[predicted > 0]
+    return out

@@ -43,6 +43,12 @@ class RangeImage:
     intensity: np.ndarray | None = None
 
 
+def _xyz64(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``x, y, z`` of ``(N, >=3)`` points as three contiguous float64 ``(N,)`` arrays (one strided cast per column:
+    casting the ``(N, 3)`` slice at once is several times slower)."""
+    return tuple(np.asarray(points[:, i], dtype=np.float64) for i in range(3))  # type: ignore[return-value]
+
+
 def point_columns(x: np.ndarray, y: np.ndarray, sensor: Sensor) -> np.ndarray:
     """Column of each point, ``(N,)`` int64 in ``[0, W)``, from its ``x, y`` (metres)."""
     w = sensor.width
@@ -76,10 +82,10 @@ MAX_OUTSIDE_FOV = 0.12
 def outside_fov(points: np.ndarray, sensor: Sensor) -> float:
     """Share of the points (beyond 0.5 m) whose elevation lies outside ``sensor``'s vertical field of view: its
     row elevations widened by half a row at either end (plus 0.5 deg for emitter offsets)."""
-    xyz = np.asarray(points[:, :3], dtype=np.float64)
-    dist = np.hypot(xyz[:, 0], xyz[:, 1])
-    keep = np.hypot(dist, xyz[:, 2]) > 0.5
-    elev = np.degrees(np.arctan2(xyz[keep, 2], dist[keep]))
+    x, y, z = _xyz64(points)
+    dist = np.hypot(x, y)
+    keep = np.hypot(dist, z) > 0.5
+    elev = np.degrees(np.arctan2(z[keep], dist[keep]))
     rows = sensor.row_elevations_deg()
     margin = (rows.max() - rows.min()) / max(sensor.beams - 1, 1) / 2 + 0.5
     return float(((elev < rows.min() - margin) | (elev > rows.max() + margin)).mean()) if len(elev) else 0.0
@@ -98,9 +104,12 @@ def check_sensor_fit(points: np.ndarray, sensor: Sensor, path: "str | Path") -> 
 
 def point_rows(points: np.ndarray, sensor: Sensor) -> np.ndarray:
     """Row of each point, ``(N,)`` int64, -1 for points outside the vertical FOV."""
-    xyz = np.asarray(points[:, :3], dtype=np.float64)
-    dist = np.hypot(xyz[:, 0], xyz[:, 1])
-    elev = np.degrees(np.arctan2(xyz[:, 2], dist))
+    return _rows(*_xyz64(points), sensor)
+
+
+def _rows(x: np.ndarray, y: np.ndarray, z: np.ndarray, sensor: Sensor) -> np.ndarray:
+    dist = np.hypot(x, y)
+    elev = np.degrees(np.arctan2(z, dist))
     h = sensor.beams
     if sensor.vertical == "bins":
         fov = sensor.fov_up_deg - sensor.fov_down_deg
@@ -113,7 +122,7 @@ def point_rows(points: np.ndarray, sensor: Sensor) -> np.ndarray:
     else:
         table = np.sort(np.asarray(sensor.elevations_deg))
         if sensor.beam_heights_m is not None:
-            elev = _elevation_from_emitters(xyz[:, 2], dist, elev, table, sensor)
+            elev = _elevation_from_emitters(z, dist, elev, table, sensor)
         bottom = _nearest_beam(elev, table)
     bottom[(bottom < 0) | (bottom >= h)] = -1
     if sensor.row0 == "top":
@@ -171,14 +180,14 @@ def project(points: np.ndarray, sensor: Sensor, *, order: Literal["last", "close
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < (4 if intensity else 3):
         raise ValueError(f"points must be (N, {'>=4' if intensity else '>=3'}), got shape {points.shape}")
-    xyz = points[:, :3].astype(np.float64)
-    rows = point_rows(xyz, sensor) if rows is None else np.asarray(rows, dtype=np.int64)
-    if rows.shape != (len(xyz),):
-        raise ValueError(f"rows must have shape ({len(xyz)},), got {rows.shape}")
-    cols = point_columns(xyz[:, 0], xyz[:, 1], sensor)
+    x, y, z = _xyz64(points)
+    rows = _rows(x, y, z, sensor) if rows is None else np.asarray(rows, dtype=np.int64)
+    if rows.shape != (len(x),):
+        raise ValueError(f"rows must have shape ({len(x)},), got {rows.shape}")
+    cols = point_columns(x, y, sensor)
     heights = sensor.row_heights_m()
-    z_rel = xyz[:, 2] - (heights[np.maximum(rows, 0)] if sensor.beam_heights_m is not None else 0.0)
-    rng = np.sqrt(xyz[:, 0] ** 2 + xyz[:, 1] ** 2 + z_rel ** 2)
+    z_rel = z - heights[np.maximum(rows, 0)] if sensor.beam_heights_m is not None else z
+    rng = np.sqrt(x * x + y * y + z_rel * z_rel)
     far = rng > sensor.max_range
     keep = (rows >= 0) & np.isfinite(rng) & (rng > sensor.min_range)
     if order == "closest":
@@ -229,16 +238,20 @@ def unproject(range_image: Array, sensor: Sensor, *, keep_empty: bool = False) -
         raise ValueError(f"range image shape {tuple(range_image.shape)} does not match sensor {sensor.name!r} "
                          f"({sensor.beams}, {sensor.width})")
     dirs = pixel_directions(sensor)
-    offset = np.zeros_like(dirs)
-    offset[..., 2] = sensor.row_heights_m()[:, None]
+    if "offsets" not in sensor._cache:
+        sensor._cache["offsets"] = np.zeros_like(dirs)
+        sensor._cache["offsets"][..., 2] = sensor.row_heights_m()[:, None]
+    offset = sensor._cache["offsets"]
     if isinstance(range_image, torch.Tensor):
         dirs_t = torch.as_tensor(dirs, dtype=range_image.dtype, device=range_image.device)
         off_t = torch.as_tensor(offset, dtype=range_image.dtype, device=range_image.device)
         pts = range_image[..., None] * dirs_t + off_t * (range_image[..., None] > 0)
         return pts.reshape(-1, 3) if keep_empty else pts[range_image > 0]
     r = np.asarray(range_image, dtype=np.float64)
-    pts = (r[..., None] * dirs + offset * (r[..., None] > 0)).astype(np.float32)
-    return pts.reshape(-1, 3) if keep_empty else pts[r > 0]
+    if keep_empty:
+        return (r[..., None] * dirs + offset * (r[..., None] > 0)).astype(np.float32).reshape(-1, 3)
+    hit = np.flatnonzero(r > 0)  # only the returns: the empty pixels cost nothing
+    return (r.reshape(-1)[hit, None] * dirs.reshape(-1, 3)[hit] + offset.reshape(-1, 3)[hit]).astype(np.float32)
 
 
 def downsample(image: Array, factor: int = 4, offset: int = 0) -> Array:

@@ -48,6 +48,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
     p.add_argument("--amp", action="store_true", help="autocast (float16 on CUDA, bfloat16 on CPU)")
     p.add_argument("--batch", type=int, default=4, help="frames per forward pass")
+    p.add_argument("--workers", type=int, default=0, metavar="N",
+                   help="scan files: worker processes that read, project, merge and write while the model runs "
+                        "(default 0: all in this process)")
     p.add_argument("--columns", type=int, default=None, help="float32 values per point in raw .bin inputs")
     p.add_argument("--overwrite", action="store_true",
                    help="redo existing outputs (default: keep and skip them, so a rerun resumes; never inputs)")
@@ -74,6 +77,7 @@ def _check_options(args: argparse.Namespace) -> None:
     if args.write_std and (not args.mc_samples or args.format == "bin"):
         raise UsageError("--write-std needs --mc-samples > 0 and --format pcd, ply or npy")
     check_at_least("--batch", args.batch, 1)
+    check_at_least("--workers", args.workers, 0)
     check_at_least("--mc-samples", args.mc_samples, 0)
     check_at_least("--max-rel-std", args.max_rel_std, 0, strict=True)
     check_columns(args.columns)
@@ -105,7 +109,8 @@ def _run_scans(args: argparse.Namespace) -> int:
         report = upsample_files(
             upsampler, pairs, batch=args.batch, columns=args.columns, overwrite=args.overwrite,
             on_message=tqdm.write, on_progress=bar.update, drop_beams=args.drop_beams,
-            mc_samples=args.mc_samples, max_rel_std=args.max_rel_std, with_std=args.write_std)
+            mc_samples=args.mc_samples, max_rel_std=args.max_rel_std, with_std=args.write_std,
+            workers=args.workers)
     print(f"written {len(report.written)}, skipped {len(report.skipped)} existing, failed {len(report.failed)} "
           f"(in {Path(args.out)})")
     if report.failed:

@@ -1,0 +1,90 @@
+"""flashsr.parallel, and the --workers paths of evaluate and upsample: same results as in one process."""
+import hashlib
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flashsr.cli import main
+from flashsr.io import ScanFileError
+from flashsr.parallel import InlineExecutor, lookahead, prefetch, worker_pool
+
+
+def _square_or_fail(x: int) -> int:
+    if x == 3:
+        raise ScanFileError(Path(f"scan{x}.bin"), "bad scan")
+    return x * x
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_prefetch_keeps_order_and_delivers_each_error_with_its_item(workers):
+    with worker_pool(workers) as pool:
+        out = []
+        for item, future in prefetch(pool, _square_or_fail, range(8), lookahead(pool, workers)):
+            try:
+                out.append((item, future.result()))
+            except ScanFileError as e:  # crosses the process boundary with its type, path and message
+                out.append((item, (type(e).__name__, str(e.path), str(e))))
+    assert out == [(i, i * i) if i != 3 else (3, ("ScanFileError", "scan3.bin", "scan3.bin: bad scan"))
+                   for i in range(8)]
+
+
+def test_prefetch_submits_at_most_ahead_items_beyond_the_one_consumed():
+    submitted = []
+
+    def record(x):
+        submitted.append(x)
+        return x
+
+    seen = []
+    for item, _ in prefetch(InlineExecutor(), record, range(6), ahead=2):
+        seen.append((item, len(submitted)))
+    assert seen == [(0, 3), (1, 4), (2, 5), (3, 6), (4, 6), (5, 6)]
+    assert lookahead(InlineExecutor(), 3) == 0
+    with pytest.raises(ValueError, match="workers must be >= 0"):
+        with worker_pool(-1):
+            pass
+
+
+@pytest.fixture
+def folder(tmp_path, real_data):
+    """Two real KITTI scans and a truncated file."""
+    root = tmp_path / "in"
+    root.mkdir()
+    for i in range(2):
+        shutil.copy(real_data / "kitti-hdl64" / f"kitti_raw_seqA_000000000{i}.bin", root)
+    (root / "truncated.bin").write_bytes((root / "kitti_raw_seqA_0000000000.bin").read_bytes()[:1001])
+    return root
+
+
+def _hashes(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*"))
+            if p.is_file()}
+
+
+def test_upsample_with_workers_writes_the_same_files(folder, tmp_path, capsys):
+    outs = {}
+    for workers in (0, 2):
+        out = tmp_path / f"out{workers}"
+        rc = main(["upsample", str(folder), "-o", str(out), "--model", "bilinear_skip", "--drop-beams", "4",
+                   "--batch", "2", "--workers", str(workers)])
+        assert rc == 1
+        captured = capsys.readouterr().out
+        assert f"skipped {folder / 'truncated.bin'}" in captured
+        assert "written 2, skipped 0 existing, failed 1" in captured
+        outs[workers] = _hashes(out)
+    assert len(outs[0]) == 2 and outs[0] == outs[2]
+
+
+def test_evaluate_with_workers_gives_the_same_scores(folder, tmp_path, capsys):
+    csv = {}
+    for workers in (0, 1):
+        out = tmp_path / f"eval{workers}"
+        rc = main(["evaluate", "--model", "bilinear", "--compare", "nearest", "--data", str(folder), "--out",
+                   str(out), "--workers", str(workers)])
+        assert rc == 1  # the truncated scan is listed and skipped
+        assert "truncated.bin" in capsys.readouterr().out
+        csv[workers] = (out / "metrics.csv").read_text()
+    assert csv[0] == csv[1] and len(csv[0].splitlines()) == 1 + 2 * 2 * 2  # 2 frames x 2 models x 2 protocols
+    assert not np.isnan(np.loadtxt(csv[0].splitlines()[1:], delimiter=",", usecols=[3])).any()
