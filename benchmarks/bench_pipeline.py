@@ -56,11 +56,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--stages", action="store_true", help="also time each step of the path")
+    p.add_argument("--compile", action="store_true", help="Upsampler.compile() every model (warm-up compiles)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     keep_freed_memory()
     files = sorted((REAL / "kitti-hdl64").glob("*.bin"))
     ups = {m: Upsampler.load(m) for m in args.models}
+    if args.compile:
+        ups = {m: up.compile() for m, up in ups.items()}
     times: dict[str, list[float]] = {m: [] for m in ups}
     for f in files[:2]:  # warm-up
         for up in ups.values():

@@ -19,9 +19,14 @@ Decisions:
   with ``std > max_rel_std * mean`` is emptied. The model needs a dropout layer with ``p > 0`` (build it with
   ``dropout=0.1``, say); otherwise :func:`flashsr.models.mc_dropout.mc_predict` raises.
 - ``amp`` runs the model under autocast: float16 on CUDA, bfloat16 on CPU; outputs are cast back to float32.
+- :meth:`Upsampler.compile` runs the network through ``torch.compile`` (inductor: a C++ compiler on the CPU).
+  Each new input shape compiles once (tens of seconds on a 2-core CPU), then frames run faster (measured in
+  ``benchmarks/README.md``, "Speed of the whole path"); worth it for a stream or a folder, not for one scan. If
+  compiling fails (no compiler), a warning says why and the model runs eagerly. MC dropout always runs eagerly.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -160,6 +165,7 @@ class Upsampler:
         self.valid_range, self.input_window = valid_range, input_window
         self.encoding = check_encoding(encoding)
         self.edge_filter = edge_filter
+        self._compiled: nn.Module | None = None
         if not 0 <= offset < self.factor:
             raise ValueError(f"need 0 <= offset < factor, got offset={offset}, factor={self.factor}")
 
@@ -173,6 +179,21 @@ class Upsampler:
         if value is not None and not value > 0:
             raise ValueError(f"edge_filter must be a positive relative jump (e.g. 0.5), got {value}")
         self._edge_filter = value
+
+    def compile(self) -> "Upsampler":
+        """Run the network through ``torch.compile`` from now on (see the module docstring); returns self."""
+        self._compiled = torch.compile(self.model, dynamic=False)
+        return self
+
+    def _network(self, x: torch.Tensor) -> torch.Tensor:
+        if self._compiled is None:
+            return self.model(x)
+        try:
+            return self._compiled(x)
+        except Exception as e:  # noqa: BLE001 - inductor's errors have no common base; eager gives any real error
+            warnings.warn(f"torch.compile failed, running the model eagerly: {str(e).strip().splitlines()[0]}")
+            self._compiled = None
+            return self.model(x)
 
     # --- construction ------------------------------------------------------------------------------------------
 
@@ -278,7 +299,7 @@ class Upsampler:
                                        transform=lambda y: from_network(y.float(), self.encoding))
                 pred, std = mc_filter(mean, std, max_rel_std), std[:, 0].float()
             else:
-                pred = from_network(self.model(x).float(), self.encoding)
+                pred = from_network(self._network(x).float(), self.encoding)
         h, w = low_m.shape[-2:]
         if tuple(pred.shape[-2:]) != (h * self.factor, w):
             raise ValueError(f"model returned {tuple(pred.shape[-2:])} for input {(h, w)}, expected "

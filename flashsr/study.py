@@ -98,13 +98,23 @@ def read_study(path: "str | Path", extra_overrides: list[str] = ()) -> Study:
                  [*raw.get("overrides", []), *extra_overrides])
 
 
+def final_val_mae(run_dir: Path) -> float | None:
+    """The validation MAE (metres) a finished run recorded after its last epoch (``last.safetensors``)."""
+    from flashsr.train.checkpoint import read_meta
+
+    return read_meta(run_dir / "last.safetensors").get("val_mae")
+
+
 def summarise(per_run: dict[str, dict[int, dict[str, float]]]) -> dict[str, dict[str, Any]]:
-    """``{variant: {seed: {metric: run mean}}}`` -> ``{variant: {"seeds": n, metric: mean, metric_std: std}}``."""
+    """``{variant: {seed: {metric: run mean}}}`` -> ``{variant: {"seeds": n, metric: mean, metric_std: std}}``
+    for the :data:`METRICS` and, where every run has it (trained variants), ``val_mae``."""
     out = {}
     for variant, runs in per_run.items():
         row: dict[str, Any] = {"seeds": len(runs)}
-        for m in METRICS:
-            values = [r[m] for r in runs.values()]
+        for m in [*METRICS, "val_mae"]:
+            values = [r[m] for r in runs.values() if r.get(m) is not None]
+            if len(values) < len(runs):
+                continue
             row[m] = statistics.fmean(values)
             row[f"{m}_std"] = statistics.stdev(values) if len(values) > 1 else math.nan
         out[variant] = row
@@ -114,13 +124,15 @@ def summarise(per_run: dict[str, dict[int, dict[str, float]]]) -> dict[str, dict
 def table(summary: dict[str, dict[str, Any]], protocol: str) -> str:
     """Markdown table: variant, seeds, then ``mean +- std`` per metric."""
     def cell(row: dict[str, Any], m: str) -> str:
+        if m not in row:
+            return "-"
         std = row[f"{m}_std"]
         return f"{row[m]:.4f}" + ("" if math.isnan(std) else f" ± {std:.4f}")
 
     lines = [f"Protocol `{protocol}`; mean over seeds ± sample std over seeds (each seed's value is its run's "
-             "mean over the evaluation frames).", "",
-             "| variant | seeds | MAE (m) | CD (m²) | IoU | F1 |", "|---|---|---|---|---|---|"]
-    lines += [f"| `{name}` | {row['seeds']} | " + " | ".join(cell(row, m) for m in METRICS) + " |"
+             "mean over the evaluation frames; final val MAE: its validation MAE after the last epoch).", "",
+             "| variant | seeds | MAE (m) | CD (m²) | IoU | F1 | final val MAE (m) |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| `{name}` | {row['seeds']} | " + " | ".join(cell(row, m) for m in [*METRICS, "val_mae"]) + " |"
               for name, row in summary.items()]
     return "\n".join(lines) + "\n"
 
@@ -182,7 +194,8 @@ def run(args: argparse.Namespace) -> int:
         raise WorkError(f"{len(failed)} of {len(files)} evaluation scan(s) could not be scored (listed above); "
                         "fix or remove them and rerun (the trained runs are reused)")
     means = {name: aggregate(m for model, _, _, m in scores if model == name)["mean"] for name in upsamplers}
-    per_run = {v: {s: means[checkpoints[(v, s)]] for s in study.seeds} for v in study.variants}
+    per_run = {v: {s: means[checkpoints[(v, s)]] | {"val_mae": final_val_mae(Path(configs[(v, s)].train.out_dir))}
+                   for s in study.seeds} for v in study.variants}
     per_run |= {name: {0: means[name]} for name in study.compare}
     summary = summarise(per_run)
     text = table(summary, study.protocol)

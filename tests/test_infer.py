@@ -178,3 +178,29 @@ def test_mc_dropout_mean_and_std_are_taken_in_metres():
     assert torch.allclose(std, std_m[:, 0]) and torch.allclose(pred, mc_filter(mean_m, std_m, 0.5)[:, 0])
     assert not torch.allclose(mean_m, from_network(mean_n), rtol=0.05)  # the two spaces really differ here
 
+
+
+@pytest.mark.slow
+def test_compiled_model_gives_the_eager_prediction():
+    torch.manual_seed(0)
+    up = Upsampler.from_name("tulip_tiny", random_weights=True)
+    low = np.random.default_rng(0).uniform(2, 60, (2, 16, 256)).astype(np.float32)
+    eager = up.predict(low).range
+    compiled = up.compile().predict(low).range
+    assert up._compiled is not None  # it compiled, did not fall back
+    np.testing.assert_allclose(compiled, eager, rtol=1e-4, atol=1e-3)
+
+
+def test_compile_failure_warns_and_runs_eagerly(monkeypatch):
+    def broken(model, **kwargs):
+        def call(x):
+            raise RuntimeError("CppCompileError: no C++ compiler\nlong details")
+        return call
+
+    monkeypatch.setattr(torch, "compile", broken)
+    up = Upsampler.from_name("bilinear_skip")
+    low = np.random.default_rng(0).uniform(2, 60, (16, 64)).astype(np.float32)
+    eager = up.upsample_image(low)
+    with pytest.warns(UserWarning, match="torch.compile failed, running the model eagerly: CppCompileError"):
+        assert np.array_equal(up.compile().upsample_image(low), eager)
+    assert up._compiled is None

@@ -47,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "model's factor")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
     p.add_argument("--amp", action="store_true", help="autocast (float16 on CUDA, bfloat16 on CPU)")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the model: the first batch compiles (tens of seconds on a small CPU), the "
+                        "rest run faster; for folders and captures, not single scans")
     p.add_argument("--batch", type=int, default=4, help="frames per forward pass")
     p.add_argument("--workers", type=int, default=0, metavar="N",
                    help="scan files: worker processes that read, project, merge and write while the model runs "
@@ -87,6 +90,8 @@ def _check_options(args: argparse.Namespace) -> None:
 def _load(args: argparse.Namespace, sensor: "Sensor | None") -> Upsampler:
     """The model, refused (:class:`UsageError`) when ``--drop-beams`` or ``--mc-samples`` does not fit it."""
     upsampler = load_upsampler(args.model, device=args.device, amp=args.amp, sensor=sensor)
+    if args.compile:
+        upsampler.compile()
     if args.drop_beams is not None and args.drop_beams != upsampler.factor:
         raise UsageError(f"--drop-beams {args.drop_beams}: {args.model} up-samples by {upsampler.factor}; give "
                          f"--drop-beams {upsampler.factor} for high-res scans, or no --drop-beams for low-res ones")

@@ -9,6 +9,7 @@ import yaml
 
 from flashsr.cli import main
 from flashsr.study import read_study
+from flashsr.train.checkpoint import read_meta
 from flashsr.train.config import load_config
 
 from conftest import tiny_config
@@ -39,8 +40,13 @@ def test_study_trains_evaluates_and_reuses_runs(study_file, tmp_path, capsys):
         assert maes[0] != maes[1]  # another seed, another run
         assert summary[variant]["mae"] == pytest.approx(statistics.fmean(maes))
         assert summary[variant]["mae_std"] == pytest.approx(statistics.stdev(maes))
+        vals = [runs[variant][s]["val_mae"] for s in ("0", "1")]  # each run's validation after its last epoch
+        assert vals == [read_meta(out / f"{variant}_s{s}" / "last.safetensors")["val_mae"] for s in (0, 1)]
+        assert summary[variant]["val_mae"] == pytest.approx(statistics.fmean(vals))
     assert summary["bicubic"]["seeds"] == 1 and math.isnan(summary["bicubic"]["mae_std"])
-    assert "| `smaller` | 2 |" in (out / "study.md").read_text()
+    assert "val_mae" not in summary["bicubic"]  # not trained
+    md = (out / "study.md").read_text()
+    assert "| `smaller` | 2 |" in md and "final val MAE" in md and md.splitlines()[-1].endswith("| - |")
     # a second call reuses the finished runs (the weights stay as they are) and reports the same numbers
     before = (out / "small_s0" / "best.safetensors").stat().st_mtime_ns
     capsys.readouterr()
