@@ -141,3 +141,22 @@ def test_gate_mask_and_gated_model_keep_smooth_pixels_exact():
     with torch.no_grad():
         y, base = model(x), create_model("bilinear_skip")(x)
     assert torch.equal(y[~mask], base[~mask]) and not torch.equal(y[mask], base[mask])
+
+
+def test_under_bf16_autocast_the_base_gate_and_clamp_stay_float32():
+    """Reduced precision touches only the network's correction: the interpolation, the gate and the clamp run in
+    float32, so every gated pixel is what the float32 model gives, bit for bit, and the output is float32."""
+    from flashsr.models.residual import correction_mask
+    from flashsr.projection import from_network
+
+    x = _x("flash_tiny")
+    torch.manual_seed(0)
+    model = create_model("flash_tiny", residual="bilinear_skip", residual_init="default", residual_gate=0.1,
+                         residual_clamp=True).eval()
+    with torch.no_grad():
+        full = model(x)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y = model(x)
+    mask = correction_mask(from_network(x), 4, 0.1)
+    assert y.dtype == torch.float32
+    assert torch.equal(y[~mask], full[~mask]) and not torch.equal(y[mask], full[mask])
