@@ -2,7 +2,9 @@
 
 Per frame: read the ``.bin`` scan, keep every 4th beam (``drop_beams=4``, the 16-beam input), project, run the
 model, un-project, merge with the input points (``Upsampler.upsample``); writing the output file is left out
-(disk speed). Median over ``--rounds`` passes over the 7 scans, batch 1, ``--threads`` torch threads, glibc told
+(disk speed). ``--low-res`` times what a real 16-beam sensor's scan goes through instead: the scans are thinned
+once beforehand (written as 16-beam ``.bin`` files in a temporary folder), then read, projected, up-sampled and
+merged, with no thinning in the timed path. Median over ``--rounds`` passes over the 7 scans, batch 1, ``--threads`` torch threads, glibc told
 to keep freed memory as in ``flashsr benchmark``. ``--stages`` also times each step of that path on its own
 (median ms): read, thin (``drop_beams``: a 16-beam sensor's own scans skip it), project, model
 (``predict_raw``), finish (valid window, measured rows copied back), merge (un-project, append to the input).
@@ -13,7 +15,9 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import tempfile
 import time
+from pathlib import Path
 from typing import Callable
 
 import torch
@@ -57,29 +61,40 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--stages", action="store_true", help="also time each step of the path")
     p.add_argument("--compile", action="store_true", help="Upsampler.compile() every model (warm-up compiles)")
+    p.add_argument("--low-res", action="store_true", help="16-beam scans in (thinned beforehand, not timed)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     keep_freed_memory()
     files = sorted((REAL / "kitti-hdl64").glob("*.bin"))
     ups = {m: Upsampler.load(m) for m in args.models}
+    thin = {"drop_beams": 4}
+    if args.low_res:
+        tmp = tempfile.TemporaryDirectory()
+        first = next(iter(ups.values()))
+        lows = []
+        for f in files:
+            lows.append(Path(tmp.name) / f.name)
+            first.keep_beams(read_scan(f), first.sensor, 4).tofile(lows[-1])
+        files, thin = lows, {}
     if args.compile:
         ups = {m: up.compile() for m, up in ups.items()}
     times: dict[str, list[float]] = {m: [] for m in ups}
     for f in files[:2]:  # warm-up
         for up in ups.values():
-            up.upsample(read_scan(f), drop_beams=4)
+            up.upsample(read_scan(f), **thin)
     for _ in range(args.rounds):
         for f in files:
             for name, up in ups.items():  # interleaved, so drifts of the machine hit every model alike
                 t = time.perf_counter()
-                up.upsample(read_scan(f), drop_beams=4)
+                up.upsample(read_scan(f), **thin)
                 times[name].append(time.perf_counter() - t)
-    print(f"{len(files)} real KITTI scans x {args.rounds} rounds, {args.threads} threads, batch 1")
+    print(f"{len(files)} real KITTI scans ({'16-beam, thinned beforehand' if args.low_res else 'drop_beams=4'}) x "
+          f"{args.rounds} rounds, {args.threads} threads, batch 1{', compiled' if args.compile else ''}")
     print("| model | median ms/frame | frames/s | min ms |\n|---|---|---|---|")
     for name, t in times.items():
         med = statistics.median(t) * 1e3
         print(f"| {name} | {med:.1f} | {1e3 / med:.1f} | {min(t) * 1e3:.1f} |")
-    if args.stages:
+    if args.stages and not args.low_res:
         rows = {name: stage_times(up, files, args.rounds) for name, up in ups.items()}
         steps = list(next(iter(rows.values())))
         print(f"\n| model | {' | '.join(steps)} | sum |\n|---|{'---|' * (len(steps) + 1)}")

@@ -1,12 +1,13 @@
 """What reduced precision does to the scores of trained models: float32, bfloat16 autocast (the CPU's AMX /
-AVX-512 bf16 units) and int8 (``nn.Linear`` layers dynamically quantised, :func:`flashsr.bench.quantize_linear`),
-each on the 7 real KITTI scans (TULIP protocol, with the per-pixel surface classes), same weights.
+AVX-512 bf16 units), int8 (``nn.Linear`` layers dynamically quantised, :func:`flashsr.bench.quantize_linear`)
+and ``torch.compile`` (float32, fused kernels: :meth:`flashsr.infer.Upsampler.compile`), each on the 7 real KITTI
+scans (TULIP protocol, with the per-pixel surface classes), same weights.
 
 A mode may become a model's default only where no metric gets worse by more than the seed-to-seed spread of the
 models (``benchmarks/README.md``, tiny-scale study: about 0.005-0.01 in IoU); this script measures the change,
 the verdict is in ``benchmarks/README.md`` ("Reduced precision").
 
-    .venv/bin/python benchmarks/score_precision.py flash_small tulip_tiny_os1-64 [--data DIR --sensor S]
+    .venv/bin/python benchmarks/score_precision.py tulip_tiny flash_small [--data DIR --sensor S]
 """
 from __future__ import annotations
 
@@ -26,14 +27,14 @@ from flashsr.sensors import get_sensor
 from flashsr.surface import SurfaceStats
 
 HEAD = ("mae", "cd", "iou", "f1")
-MODES = ("fp32", "bf16", "int8")
+MODES = ("fp32", "bf16", "int8", "compile")
 
 
 def upsampler(model: str, mode: str, sensor) -> Upsampler:
     up = Upsampler.load(model, amp=mode == "bf16", sensor=sensor)
     if mode == "int8":
         up.model = quantize_linear(up.model)
-    return up
+    return up.compile() if mode == "compile" else up
 
 
 def main(argv: list[str] | None = None) -> None:

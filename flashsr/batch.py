@@ -17,7 +17,6 @@ relative structure is mirrored under ``outdir``; a file given directly goes to `
 from __future__ import annotations
 
 import os
-import warnings
 from collections import Counter, deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field
@@ -89,15 +88,13 @@ class BatchReport:
 def _read(src: Path, *, columns: int | None, fit: Sensor, sensor: Sensor, drop_beams: int | None, factor: int,
           offset: int) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """One input, ready for the model: its low-res points ``(N, C)``, their ``(h, W)`` range image in metres and
-    the reader's warnings (run in a worker with ``workers > 0``)."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        points = read_scan(src, columns=columns)
+    the reader's notes (points dropped; run in a worker thread with ``workers > 0``)."""
+    notes: list[str] = []
+    points = read_scan(src, columns=columns, notes=notes)
     check_sensor_fit(points, fit, src)
     if drop_beams:
         points = keep_rows(points, sensor, factor, offset)
-    image = project(points, sensor.low_res(factor, offset)).range
-    return points, image, [str(w.message) for w in caught]
+    return points, project(points, sensor.low_res(factor, offset)).range, notes
 
 
 def _write(dst: Path, points: np.ndarray, range_m: np.ndarray, std: np.ndarray | None, *, sensor: Sensor,
@@ -116,7 +113,7 @@ def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 
     ``sensor``, ``drop_beams``, ``mc_samples``, ``max_rel_std`` and ``with_std``.
 
     With ``workers > 0`` (:mod:`flashsr.parallel`) reading, projecting, merging and writing run in that many
-    worker processes while the model runs here. Unreadable or unwritable files, and scans whose points do not fit
+    worker threads while the model runs. Unreadable or unwritable files, and scans whose points do not fit
     the sensor (another sensor's scan, :func:`flashsr.projection.check_sensor_fit`: the high-res sensor with
     ``drop_beams``, else its low-res rows), are skipped, recorded in the report and announced with
     ``on_message("skipped ...")``; reader warnings (e.g. NaN points dropped) go to ``on_message`` too.

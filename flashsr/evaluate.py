@@ -48,7 +48,7 @@ from flashsr.io import ScanFileError, write_text_atomic
 from flashsr.models import is_learned
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.models.interpolate import BASELINES
-from flashsr.parallel import InlineExecutor, lookahead, prefetch, worker_pool
+from flashsr.parallel import lookahead, prefetch, worker_pool
 from flashsr.metrics import DEFAULT_BINS, PROTOCOLS, RANGE_WINDOW, aggregate, check_bins, evaluate_frame, metric_name
 from flashsr.projection import downsample
 from flashsr.sensors import Sensor
@@ -86,9 +86,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N >= 1 scans (sorted)")
     p.add_argument("--batch", type=int, default=None, metavar="B",
                    help="frames per forward pass (default 4 on CUDA, 1 on the CPU, where batching measured no gain)")
-    p.add_argument("--workers", type=int, default=0, metavar="N",
-                   help="worker processes that load scans and compute metrics while the models run (default 0: all "
-                        "in this process)")
+    p.add_argument("--workers", type=int, default=2, metavar="N",
+                   help="worker threads that load scans and compute metrics while the models run (default 2; 0: "
+                        "all in one thread)")
     p.add_argument("--columns", type=int, default=None,
                    help="float32 values per point in raw .bin scans (default 4; 5 for VLP-16/Ouster/nuScenes files)")
     p.add_argument("--overwrite", action="store_true", help="replace the results of an earlier evaluation in --out")
@@ -282,7 +282,7 @@ def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sen
     Frames go through each model ``batch`` at a time (one forward pass; frames of another shape than the batch's
     first start a new batch); the scores are those of one frame at a time, in the same order (with MC dropout,
     of other random draws). With ``workers > 0`` (:mod:`flashsr.parallel`) loading the frames and their metrics
-    run in that many worker processes while the models run here; the scores are the same.
+    run in that many worker threads while the models run; the scores are the same.
 
     ``mc_samples`` applies to the first model and every learned one (baselines are deterministic). With
     ``surface`` (``{model: SurfaceStats}``, filled in here), each model's raw prediction is also pooled by
@@ -310,10 +310,9 @@ def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sen
             classes = {}  # (factor, offset) -> surface classes of this frame, shared by models that keep the same rows
             for name, up in upsamplers.items():
                 pred = preds[name][k]
-                args = (pred, gt) if inline else (pred.cpu().numpy(), gt.cpu().numpy())
                 for protocol in protocols:
                     queued.append((name, protocol, frame, pool.submit(
-                        evaluate_frame, *args, sensor, protocol, up.factor, voxel_size=voxel_size, bins=bins)))
+                        evaluate_frame, pred, gt, sensor, protocol, up.factor, voxel_size=voxel_size, bins=bins)))
                 if surface is not None:
                     rows = (up.factor, up.offset)
                     if rows not in classes:
@@ -323,7 +322,7 @@ def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sen
         collect(ahead * len(upsamplers) * len(protocols))
 
     with worker_pool(workers) as pool:
-        inline, ahead = isinstance(pool, InlineExecutor), lookahead(pool, workers)
+        ahead = lookahead(pool, workers)
         loaded = prefetch(pool, _load, frames, ahead)
         for (frame, _), image in tqdm(loaded, desc="evaluate", unit="frame", total=total, disable=None):
             try:

@@ -48,13 +48,15 @@ def is_scan_file(path: "str | Path") -> bool:
 
 
 def read_scan(path: "str | Path", *, columns: int | None = None,
-              nonfinite: Literal["drop", "error"] = "drop") -> np.ndarray:
+              nonfinite: Literal["drop", "error"] = "drop", notes: list[str] | None = None) -> np.ndarray:
     """Read a point cloud file into ``(N, C)`` float32, ``C >= 3`` (x, y, z metres, then intensity and extras).
 
     Args:
         path: the file; the format comes from its suffix.
         columns: float32 values per point for raw ``.bin`` files (default 4 for ``.bin``, 5 for ``.pcd.bin``).
         nonfinite: ``"drop"`` points with NaN/Inf coordinates (with a warning) or ``"error"``.
+        notes: when given, what would be warned (points dropped) is appended here instead: no global warning
+            state is touched, so threads can read scans side by side (:mod:`flashsr.parallel`).
 
     A ``.npy`` range image cannot be read as points without a sensor: use :func:`read_range_image`.
     """
@@ -78,7 +80,7 @@ def read_scan(path: "str | Path", *, columns: int | None = None,
         pts = _read_ply(path)
     else:
         raise ScanFileError(path, f"unknown scan format {kind!r}; supported: .bin, .pcd.bin, .npy, .pcd, .ply")
-    return _validate_points(path, np.asarray(pts, dtype=np.float32), nonfinite)
+    return _validate_points(path, np.asarray(pts, dtype=np.float32), nonfinite, notes)
 
 
 def read_range_image(path: "str | Path") -> np.ndarray:
@@ -124,7 +126,8 @@ def _read_raw(path: Path, size: int, columns: int) -> np.ndarray:
     return np.fromfile(path, dtype="<f4").reshape(-1, columns)
 
 
-def _validate_points(path: Path, pts: np.ndarray, nonfinite: str) -> np.ndarray:
+def _validate_points(path: Path, pts: np.ndarray, nonfinite: str,
+                     notes: list[str] | None = None) -> np.ndarray:
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ScanFileError(path, f"points must be (N, >=3), got shape {pts.shape}")
     if len(pts) == 0:
@@ -135,7 +138,11 @@ def _validate_points(path: Path, pts: np.ndarray, nonfinite: str) -> np.ndarray:
     if bad.any():
         if nonfinite == "error":
             raise ScanFileError(path, f"{int(bad.sum())} points have NaN/Inf coordinates")
-        warnings.warn(f"{path}: dropped {int(bad.sum())} of {len(pts)} points with NaN/Inf coordinates")
+        note = f"{path}: dropped {int(bad.sum())} of {len(pts)} points with NaN/Inf coordinates"
+        if notes is None:
+            warnings.warn(note)
+        else:
+            notes.append(note)
         pts = pts[~bad]
         if len(pts) == 0:
             raise ScanFileError(path, "no finite points left")

@@ -1,5 +1,6 @@
-"""flashsr.parallel, and the --workers paths of evaluate and upsample: same results as in one process."""
+"""flashsr.parallel, and the --workers paths of evaluate and upsample: same results as in one thread."""
 import hashlib
+import pickle
 import shutil
 from pathlib import Path
 
@@ -17,6 +18,11 @@ def _square_or_fail(x: int) -> int:
     return x * x
 
 
+def test_scan_file_errors_pickle_with_their_path_and_message():
+    e = pickle.loads(pickle.dumps(ScanFileError(Path("a.bin"), "bad scan")))
+    assert type(e) is ScanFileError and e.path == Path("a.bin") and str(e) == "a.bin: bad scan"
+
+
 @pytest.mark.parametrize("workers", [0, 2])
 def test_prefetch_keeps_order_and_delivers_each_error_with_its_item(workers):
     with worker_pool(workers) as pool:
@@ -24,7 +30,7 @@ def test_prefetch_keeps_order_and_delivers_each_error_with_its_item(workers):
         for item, future in prefetch(pool, _square_or_fail, range(8), lookahead(pool, workers)):
             try:
                 out.append((item, future.result()))
-            except ScanFileError as e:  # crosses the process boundary with its type, path and message
+            except ScanFileError as e:
                 out.append((item, (type(e).__name__, str(e.path), str(e))))
     assert out == [(i, i * i) if i != 3 else (3, ("ScanFileError", "scan3.bin", "scan3.bin: bad scan"))
                    for i in range(8)]
@@ -49,12 +55,15 @@ def test_prefetch_submits_at_most_ahead_items_beyond_the_one_consumed():
 
 @pytest.fixture
 def folder(tmp_path, real_data):
-    """Two real KITTI scans and a truncated file."""
+    """Two real KITTI scans, a truncated file and one with NaN points (dropped with a note)."""
     root = tmp_path / "in"
     root.mkdir()
     for i in range(2):
         shutil.copy(real_data / "kitti-hdl64" / f"kitti_raw_seqA_000000000{i}.bin", root)
     (root / "truncated.bin").write_bytes((root / "kitti_raw_seqA_0000000000.bin").read_bytes()[:1001])
+    points = np.fromfile(root / "kitti_raw_seqA_0000000001.bin", np.float32).reshape(-1, 4)
+    points[:5, 0] = np.nan
+    points.tofile(root / "with_nan.bin")
     return root
 
 
@@ -72,9 +81,10 @@ def test_upsample_with_workers_writes_the_same_files(folder, tmp_path, capsys):
         assert rc == 1
         captured = capsys.readouterr().out
         assert f"skipped {folder / 'truncated.bin'}" in captured
-        assert "written 2, skipped 0 existing, failed 1" in captured
+        assert f"warning: {folder / 'with_nan.bin'}: dropped 5 of " in captured  # noted in the worker, said here
+        assert "written 3, skipped 0 existing, failed 1" in captured
         outs[workers] = _hashes(out)
-    assert len(outs[0]) == 2 and outs[0] == outs[2]
+    assert len(outs[0]) == 3 and outs[0] == outs[2]
 
 
 def test_evaluate_with_workers_gives_the_same_scores(folder, tmp_path, capsys):
@@ -86,5 +96,5 @@ def test_evaluate_with_workers_gives_the_same_scores(folder, tmp_path, capsys):
         assert rc == 1  # the truncated scan is listed and skipped
         assert "truncated.bin" in capsys.readouterr().out
         csv[workers] = (out / "metrics.csv").read_text()
-    assert csv[0] == csv[1] and len(csv[0].splitlines()) == 1 + 2 * 2 * 2  # 2 frames x 2 models x 2 protocols
+    assert csv[0] == csv[1] and len(csv[0].splitlines()) == 1 + 3 * 2 * 2  # 3 frames x 2 models x 2 protocols
     assert not np.isnan(np.loadtxt(csv[0].splitlines()[1:], delimiter=",", usecols=[3])).any()

@@ -43,6 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sparse", action="store_true", help="also publish the input cloud (/flashsr/points_sparse)")
     p.add_argument("--frame-id", default=None, help="frame_id of the clouds (default: the sensor's name)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the model before the first packet (tens of seconds on a small CPU), then "
+                        "each rotation runs faster (benchmarks/README.md)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --mcap file")
     p.add_argument("-v", "--verbose", action="store_true", help="one line per published frame on stderr")
 
@@ -153,6 +156,8 @@ def run(args: argparse.Namespace) -> int:
     name = args.model or (model_for(known) if known else "bilinear_skip")
     try:
         upsampler = Upsampler.load(name, device=args.device)
+        if args.compile:
+            upsampler.compile()  # compiles in live.run's warm-up, before the receiver starts
     except (FileNotFoundError, ValueError) as e:
         raise UsageError(f"--model {first_line(e)}") from None
     default_port = OUSTER_PORT if family == "ouster" else VELODYNE_PORT

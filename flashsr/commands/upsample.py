@@ -52,8 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "rest run faster; for folders and captures, not single scans")
     p.add_argument("--batch", type=int, default=4, help="frames per forward pass")
     p.add_argument("--workers", type=int, default=0, metavar="N",
-                   help="scan files: worker processes that read, project, merge and write while the model runs "
-                        "(default 0: all in this process)")
+                   help="scan files: worker threads that read, project, merge and write while the model runs "
+                        "(default 0: all in one thread, measured as fast on 2 cores)")
     p.add_argument("--columns", type=int, default=None, help="float32 values per point in raw .bin inputs")
     p.add_argument("--overwrite", action="store_true",
                    help="redo existing outputs (default: keep and skip them, so a rerun resumes; never inputs)")
