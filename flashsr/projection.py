@@ -104,26 +104,54 @@ def check_sensor_fit(points: np.ndarray, sensor: Sensor, path: "str | Path") -> 
 
 def point_rows(points: np.ndarray, sensor: Sensor) -> np.ndarray:
     """Row of each point, ``(N,)`` int64, -1 for points outside the vertical FOV."""
-    return _rows(*_xyz64(points), sensor)
+    return _rows(points, sensor)
 
 
-def _rows(x: np.ndarray, y: np.ndarray, z: np.ndarray, sensor: Sensor) -> np.ndarray:
+#: Rows of a uniform sensor are computed in float32, whose elevations are within ~1e-5 rows of float64's; points
+#: closer than this (in rows) to a rounding boundary are computed again in float64.
+ROUNDING_MARGIN = 1e-3
+
+
+def _rows(points: np.ndarray, sensor: Sensor,
+          xyz: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """:func:`point_rows`; ``xyz``: the float64 columns of ``points`` when the caller has them already."""
+    h = sensor.beams
+    if sensor.vertical != "bins" and not sensor.is_table:
+        return _bottom_to_rows(_uniform_rows(points, sensor), sensor)
+    x, y, z = xyz if xyz is not None else _xyz64(points)
     dist = np.hypot(x, y)
     elev = np.degrees(np.arctan2(z, dist))
-    h = sensor.beams
     if sensor.vertical == "bins":
         fov = sensor.fov_up_deg - sensor.fov_down_deg
         top = np.floor((1.0 - (elev - sensor.fov_down_deg) / fov) * h).astype(np.int64)
         top = np.clip(top, 0, h - 1)  # RangeNet++ clamps points outside the FOV onto the edge rows
         return top if sensor.row0 == "top" else h - 1 - top
-    if not sensor.is_table:
-        step = (sensor.fov_up_deg - sensor.fov_down_deg) / (h - 1)
-        bottom = np.round((elev - sensor.fov_down_deg) / step).astype(np.int64)
-    else:
-        table = np.sort(np.asarray(sensor.elevations_deg))
-        if sensor.beam_heights_m is not None:
-            elev = _elevation_from_emitters(z, dist, elev, table, sensor)
-        bottom = _nearest_beam(elev, table)
+    table = np.sort(np.asarray(sensor.elevations_deg))
+    if sensor.beam_heights_m is not None:
+        elev = _elevation_from_emitters(z, dist, elev, table, sensor)
+    return _bottom_to_rows(_nearest_beam(elev, table), sensor)
+
+
+def _uniform_rows(points: np.ndarray, sensor: Sensor) -> np.ndarray:
+    """Rows counted from the bottom, ``round((elev - fov_down) / step)`` (SPEC 2.1), equal to the float64 formula:
+    float32 for all points (3x cheaper), float64 for those within :data:`ROUNDING_MARGIN` of a boundary."""
+    step = (sensor.fov_up_deg - sensor.fov_down_deg) / (sensor.beams - 1)
+
+    def position(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        return (np.degrees(np.arctan2(z, np.hypot(x, y))) - sensor.fov_down_deg) / step
+
+    u = position(*(np.asarray(points[:, i], dtype=np.float32) for i in range(3)))
+    bottom = np.round(u).astype(np.float64)
+    near = np.flatnonzero(np.abs(u - np.floor(u) - 0.5) < ROUNDING_MARGIN)
+    if len(near):
+        bottom[near] = np.round(position(*(np.asarray(points[near, i], dtype=np.float64) for i in range(3))))
+    with np.errstate(invalid="ignore"):  # NaN coordinates: an invalid row, -1 below, as in float64
+        return bottom.astype(np.int64)
+
+
+def _bottom_to_rows(bottom: np.ndarray, sensor: Sensor) -> np.ndarray:
+    """Rows counted from the bottom -> the sensor's rows (``row0``), -1 outside ``[0, beams)``."""
+    h = sensor.beams
     bottom[(bottom < 0) | (bottom >= h)] = -1
     if sensor.row0 == "top":
         bottom = np.where(bottom >= 0, h - 1 - bottom, -1)
@@ -181,7 +209,7 @@ def project(points: np.ndarray, sensor: Sensor, *, order: Literal["last", "close
     if points.ndim != 2 or points.shape[1] < (4 if intensity else 3):
         raise ValueError(f"points must be (N, {'>=4' if intensity else '>=3'}), got shape {points.shape}")
     x, y, z = _xyz64(points)
-    rows = _rows(x, y, z, sensor) if rows is None else np.asarray(rows, dtype=np.int64)
+    rows = _rows(points, sensor, (x, y, z)) if rows is None else np.asarray(rows, dtype=np.int64)
     if rows.shape != (len(x),):
         raise ValueError(f"rows must have shape ({len(x)},), got {rows.shape}")
     cols = point_columns(x, y, sensor)

@@ -264,3 +264,25 @@ def test_pixel_directions_unit():
         d = pixel_directions(s)
         assert d.shape == (s.beams, s.width, 3)
         np.testing.assert_allclose(np.linalg.norm(d, axis=-1), 1.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["kitti-tulip", "os1-64"])
+def test_uniform_rows_equal_the_float64_formula_also_at_row_boundaries(name, kitti_scan):
+    """Rows of a uniform sensor come from float32 elevations, redone in float64 near a rounding boundary: on a real
+    scan and on points placed within 1e-9 .. 1e-4 rows of every boundary they are the float64 formula's rows."""
+    s = get_sensor(name)
+    step = (s.fov_up_deg - s.fov_down_deg) / (s.beams - 1)
+    rng = np.random.default_rng(0)
+    k = np.arange(-1, s.beams)[:, None]
+    offsets = np.array([-1e-4, -1e-6, -1e-9, 0.0, 1e-9, 1e-6, 1e-4])[None, :]
+    elev = np.radians(s.fov_down_deg + (k + 0.5 + offsets) * step).ravel()
+    az, d = rng.uniform(-np.pi, np.pi, elev.size), rng.uniform(3, 60, elev.size)
+    edge = np.stack([d * np.cos(az), d * np.sin(az), d * np.tan(elev)], axis=1).astype(np.float32)
+    for points in (kitti_scan[:, :3], edge):
+        p = points.astype(np.float64)
+        bottom = np.round((np.degrees(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))) - s.fov_down_deg) / step)
+        bottom = bottom.astype(np.int64)
+        expected = np.where((bottom >= 0) & (bottom < s.beams), bottom, -1)
+        if s.row0 == "top":
+            expected = np.where(expected >= 0, s.beams - 1 - expected, -1)
+        assert np.array_equal(point_rows(points, s), expected)
