@@ -27,11 +27,11 @@ from typing import Callable, Sequence
 import numpy as np
 
 from flashsr.data.layouts import find_scans
-from flashsr.infer import Upsampler, keep_rows, merge_points
+from flashsr.infer import Upsampler, low_res_input, merge_points
 from flashsr.io import ScanFileError, output_name, read_scan, write_scan
 from flashsr.parallel import lookahead, prefetch, worker_pool
-from flashsr.projection import check_sensor_fit, project
-from flashsr.sensors import Sensor, get_sensor
+from flashsr.projection import check_sensor_fit
+from flashsr.sensors import Sensor
 
 Pair = tuple[Path, Path]
 
@@ -92,9 +92,7 @@ def _read(src: Path, *, columns: int | None, fit: Sensor, sensor: Sensor, drop_b
     notes: list[str] = []
     points = read_scan(src, columns=columns, notes=notes)
     check_sensor_fit(points, fit, src)
-    if drop_beams:
-        points = keep_rows(points, sensor, factor, offset)
-    return points, project(points, sensor.low_res(factor, offset)).range, notes
+    return *low_res_input(points, sensor, factor, offset, drop_beams), notes
 
 
 def _write(dst: Path, points: np.ndarray, range_m: np.ndarray, std: np.ndarray | None, *, sensor: Sensor,
@@ -119,15 +117,9 @@ def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 
     ``on_message("skipped ...")``; reader warnings (e.g. NaN points dropped) go to ``on_message`` too.
     ``on_progress(n)`` is called as inputs are done.
     """
-    if with_std and not mc_samples:
-        raise ValueError("with_std needs mc_samples > 0")
-    if drop_beams and drop_beams != upsampler.factor:
-        raise ValueError(f"drop_beams={drop_beams} but the model up-samples by {upsampler.factor}")
+    sensor = upsampler.checked_sensor(sensor, drop_beams=drop_beams, mc_samples=mc_samples, with_std=with_std)
     report = BatchReport(skipped=[dst for _, dst in pairs if not overwrite and dst.exists()])
     pairs = [(src, dst) for src, dst in pairs if overwrite or not dst.exists()]
-    sensor = get_sensor(sensor or upsampler.sensor)
-    if sensor.beams % upsampler.factor:
-        raise ValueError(f"sensor {sensor.name!r} has {sensor.beams} beams, not divisible by {upsampler.factor}")
     geometry = dict(sensor=sensor, factor=upsampler.factor, offset=upsampler.offset)
     fit = sensor if drop_beams else sensor.low_res(upsampler.factor, upsampler.offset)
     progress = on_progress or (lambda n: None)

@@ -365,22 +365,30 @@ class Upsampler:
         Returns:
             per frame ``(N_i + P_i, C [+1])`` float32: the input points bit-exactly, then ``P_i`` predicted points.
         """
-        if with_std and not mc_samples:
-            raise ValueError("with_std needs mc_samples > 0")
-        sensor = self.sensor if sensor is None else get_sensor(sensor)
-        if sensor.beams % self.factor:
-            raise ValueError(f"sensor {sensor.name!r} has {sensor.beams} beams, not divisible by {self.factor}")
-        low_sensor = sensor.low_res(self.factor, self.offset)
-        inputs = [self.keep_beams(p, sensor, drop_beams) if drop_beams else np.asarray(p) for p in frames]
+        sensor = self.checked_sensor(sensor, drop_beams=drop_beams, mc_samples=mc_samples, with_std=with_std)
+        inputs = [low_res_input(p, sensor, self.factor, self.offset, drop_beams) for p in frames]
         out: list[np.ndarray] = []
         for start in range(0, len(inputs), batch):
             chunk = inputs[start:start + batch]
-            pred = self.predict(np.stack([project(p, low_sensor).range for p in chunk]), mc_samples=mc_samples,
+            pred = self.predict(np.stack([image for _, image in chunk]), mc_samples=mc_samples,
                                 max_rel_std=max_rel_std)
-            for i, points in enumerate(chunk):
+            for i, (points, _) in enumerate(chunk):
                 std = pred.std[i] if with_std else None
                 out.append(self.merge_points(points, pred.range[i], std, sensor))
         return out
+
+    def checked_sensor(self, sensor: "Sensor | str | dict | None", *, drop_beams: int | None = None,
+                       mc_samples: int = 0, with_std: bool = False) -> Sensor:
+        """The high-res sensor of an up-sampling run (default: the Upsampler's), once the options are known to fit
+        it and the model (``ValueError`` otherwise): :meth:`upsample_batch` and :func:`flashsr.batch.upsample_files`."""
+        if with_std and not mc_samples:
+            raise ValueError("with_std needs mc_samples > 0")
+        if drop_beams and drop_beams != self.factor:
+            raise ValueError(f"drop_beams={drop_beams} but the model up-samples by {self.factor}")
+        sensor = self.sensor if sensor is None else get_sensor(sensor)
+        if sensor.beams % self.factor:
+            raise ValueError(f"sensor {sensor.name!r} has {sensor.beams} beams, not divisible by {self.factor}")
+        return sensor
 
     def upsample(self, points: np.ndarray, **kwargs) -> np.ndarray:
         """Up-sample one scan; keyword arguments as in :meth:`upsample_batch`."""
@@ -396,6 +404,15 @@ def keep_rows(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0) 
     """The points ``(N, C)`` of a high-res scan whose ``sensor`` row is in ``offset::factor`` (a low-res scan)."""
     rows = point_rows(points, sensor)
     return points[(rows >= 0) & (rows % factor == offset)]
+
+
+def low_res_input(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0,
+                  drop_beams: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The model's input from one scan: its low-res points ``(N, C)`` (with ``drop_beams``, the rows
+    ``offset::factor`` of a high-res scan, :func:`keep_rows`) and their ``(h, W)`` range image in metres on
+    ``sensor.low_res(factor, offset)``."""
+    points = keep_rows(points, sensor, factor, offset) if drop_beams else np.asarray(points)
+    return points, project(points, sensor.low_res(factor, offset)).range
 
 
 def merge_points(points: np.ndarray, range_m: np.ndarray, std: np.ndarray | None, sensor: Sensor, factor: int,

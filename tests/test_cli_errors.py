@@ -172,6 +172,7 @@ ROWS = [
     *[(f"upsample-{name}", UPSAMPLE + extra, 2, needle) for name, extra, needle in [
         ("batch-0", ["--batch", "0"], "--batch must be >= 1"),
         ("batch-negative", ["--batch", "-2"], "--batch must be >= 1"),
+        ("workers-negative", ["--workers", "-1"], "--workers must be >= 0"),
         ("mc-negative", ["--mc-samples", "-1"], "--mc-samples must be >= 0"),
         ("mc-without-dropout", ["--mc-samples", "3"], "no dropout layer"),
         ("drop-beams-2", ["--drop-beams", "2"], "--drop-beams 2: bilinear_skip up-samples by 4"),
@@ -193,6 +194,7 @@ ROWS = [
     *[(f"evaluate-{name}", EVALUATE + extra, 2, needle) for name, extra, needle in [
         ("limit-negative", ["--limit", "-1"], "--limit must be >= 1"),
         ("limit-0", ["--limit", "0"], "--limit must be >= 1"),
+        ("workers-negative", ["--workers", "-1"], "--workers must be >= 0"),
         ("out-file", ["--out", "notes.txt"], "not a folder"),
         ("earlier-results", ["--out", "earlier_eval"], "--overwrite"),
         ("device-banana", ["--device", "banana"], "--device banana"),

@@ -156,10 +156,10 @@ def run(args: argparse.Namespace) -> int:
     name = args.model or (model_for(known) if known else "bilinear_skip")
     try:
         upsampler = Upsampler.load(name, device=args.device)
-        if args.compile:
-            upsampler.compile()  # compiles in live.run's warm-up, before the receiver starts
     except (FileNotFoundError, ValueError) as e:
         raise UsageError(f"--model {first_line(e)}") from None
+    if args.compile:
+        upsampler.compile()  # compiles in live.run's warm-up, before the receiver starts
     default_port = OUSTER_PORT if family == "ouster" else VELODYNE_PORT
     try:
         if args.pcap is not None:
