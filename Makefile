@@ -1,17 +1,20 @@
 # flashsr developer entry points. Each target creates .venv on first use.
 PYTHON ?= python3
 TORCH  ?= torch==2.13.0
+EXTRAS := export,viz,fast,sensors,downstream,test
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+# the newest release of every dependency (no constraints), in a venv of its own
+LATEST := .venv-latest
 
-.PHONY: demo test venv clean bench
+.PHONY: demo test test-latest venv clean bench constraints
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH)"
-	$(PY) -m pip install -q -e ".[export,viz,fast,sensors,test]"
+	$(PY) -m pip install -q -c constraints.txt -e ".[$(EXTRAS)]"
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -21,6 +24,20 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# the suite against the newest releases (torch stays $(TORCH)): a release that breaks us shows the day it appears
+test-latest:
+	test -x $(LATEST)/bin/python || $(PYTHON) -m venv $(LATEST)
+	$(LATEST)/bin/python -m pip install -q --upgrade pip
+	$(LATEST)/bin/python -m pip install -q "$(TORCH)"
+	$(LATEST)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -e ".[$(EXTRAS)]"
+	$(LATEST)/bin/python -m pip list --format=freeze | grep -i -E "^(hypothesis|numpy|scipy|rosbags|ouster-sdk|kiss-icp)=" || true
+	$(LATEST)/bin/python -m pytest -q -p no:cacheprovider
+
+# rewrite constraints.txt from the tested .venv
+constraints: $(STAMP)
+	{ sed -n '1,3p' constraints.txt; $(PY) -m pip freeze --exclude-editable | grep -v -i -E "^(torch|nvidia|flashsr)"; } > constraints.txt.tmp
+	mv constraints.txt.tmp constraints.txt
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_projection.py
@@ -35,4 +52,4 @@ bench: $(STAMP)
 	$(VENV)/bin/flashsr benchmark --models flash,tulip --mc-samples 20 --threads 2
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) $(LATEST) runs .pytest_cache

@@ -55,8 +55,10 @@ def slow_stats(pred, gt, factor, offset, window=(2.0, 80.0)):
 
 # --- strategies --------------------------------------------------------------------------------------------------
 
-# ranges with repeats and values on the class boundaries (100 vs 102 is a jump of exactly 2 %, 100 vs 110 10 %)
-value = st.one_of(st.floats(0.5, 90, width=32), st.sampled_from([0.0, 0.0, 1.9, 100.0, 102.0, 110.0, 98.0, 50.0]))
+# ranges with repeats and values on the class boundaries (100 vs 102 is a jump of exactly 2 %, 100 vs 110 10 %);
+# float32 values only: newer hypothesis refuses an element that the array's dtype cannot hold exactly
+value = st.one_of(st.floats(0.5, 90, width=32),
+                  st.sampled_from([0.0, 0.0, float(np.float32(1.9)), 100.0, 102.0, 110.0, 98.0, 50.0]))
 
 
 @st.composite
