@@ -50,7 +50,7 @@ def stage_times(up: Upsampler, files: list, rounds: int) -> dict[str, float]:
             image = timed("project", lambda: project(low, low_sensor).range[None])
             raw, _ = timed("model", up.predict_raw, torch.from_numpy(image))
             pred = timed("finish", up.finish, image, raw)
-            timed("merge", up.merge_points, low, pred.range[0], None, sensor)
+            timed("merge", up.merge_points, low, pred.range[0], pred.confidence[0], None, sensor)
     return {k: statistics.median(v) for k, v in times.items()}
 
 

@@ -27,10 +27,9 @@ from typing import Callable, Sequence
 import numpy as np
 
 from flashsr.data.layouts import find_scans
-from flashsr.infer import Upsampler, low_res_input, merge_points
+from flashsr.infer import Upsampler, check_scan, low_res_input, merge_points
 from flashsr.io import ScanFileError, output_name, read_scan, write_scan
 from flashsr.parallel import lookahead, prefetch, worker_pool
-from flashsr.projection import check_sensor_fit
 from flashsr.sensors import Sensor
 
 Pair = tuple[Path, Path]
@@ -85,20 +84,21 @@ class BatchReport:
     failed: list[tuple[Path, str]] = field(default_factory=list)
 
 
-def _read(src: Path, *, columns: int | None, fit: Sensor, sensor: Sensor, drop_beams: int | None, factor: int,
+def _read(src: Path, *, columns: int | None, sensor: Sensor, drop_beams: int | None, factor: int,
           offset: int) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """One input, ready for the model: its low-res points ``(N, C)``, their ``(h, W)`` range image in metres and
     the reader's notes (points dropped; run in a worker thread with ``workers > 0``)."""
     notes: list[str] = []
     points = read_scan(src, columns=columns, notes=notes)
-    check_sensor_fit(points, fit, src)
+    check_scan(points, sensor, factor, offset, drop_beams, src)
     return *low_res_input(points, sensor, factor, offset, drop_beams), notes
 
 
-def _write(dst: Path, points: np.ndarray, range_m: np.ndarray, std: np.ndarray | None, *, sensor: Sensor,
-           factor: int, offset: int, overwrite: bool) -> Path:
+def _write(dst: Path, points: np.ndarray, range_m: np.ndarray, confidence: np.ndarray, std: np.ndarray | None, *,
+           sensor: Sensor, factor: int, offset: int, overwrite: bool) -> Path:
     """Merge one prediction with its input points and write it atomically (run in a worker with ``workers > 0``)."""
-    return write_scan(dst, merge_points(points, range_m, std, sensor, factor, offset), overwrite=overwrite)
+    return write_scan(dst, merge_points(points, range_m, confidence, std, sensor, factor, offset),
+                      overwrite=overwrite, confidence=True)
 
 
 def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 4, columns: int | None = None,
@@ -112,8 +112,8 @@ def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 
 
     With ``workers > 0`` (:mod:`flashsr.parallel`) reading, projecting, merging and writing run in that many
     worker threads while the model runs. Unreadable or unwritable files, and scans whose points do not fit
-    the sensor (another sensor's scan, :func:`flashsr.projection.check_sensor_fit`: the high-res sensor with
-    ``drop_beams``, else its low-res rows), are skipped, recorded in the report and announced with
+    the run (another sensor's scan, or a high-res scan without ``drop_beams``: :func:`flashsr.infer.check_scan`),
+    are skipped, recorded in the report and announced with
     ``on_message("skipped ...")``; reader warnings (e.g. NaN points dropped) go to ``on_message`` too.
     ``on_progress(n)`` is called as inputs are done.
     """
@@ -121,7 +121,6 @@ def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 
     report = BatchReport(skipped=[dst for _, dst in pairs if not overwrite and dst.exists()])
     pairs = [(src, dst) for src, dst in pairs if overwrite or not dst.exists()]
     geometry = dict(sensor=sensor, factor=upsampler.factor, offset=upsampler.offset)
-    fit = sensor if drop_beams else sensor.low_res(upsampler.factor, upsampler.offset)
     progress = on_progress or (lambda n: None)
 
     def fail(path: Path, reason: str) -> None:
@@ -144,14 +143,14 @@ def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 
                                  max_rel_std=max_rel_std)
         for i, (src, dst, points, _) in enumerate(chunk):
             std = pred.std[i] if with_std else None
-            writes.append((src, dst, pool.submit(_write, dst, points, pred.range[i], std, overwrite=overwrite,
-                                                 **geometry)))
+            writes.append((src, dst, pool.submit(_write, dst, points, pred.range[i], pred.confidence[i], std,
+                                                 overwrite=overwrite, **geometry)))
         chunk.clear()
         collect(ahead)
 
     with worker_pool(workers) as pool:
         ahead = lookahead(pool, workers)
-        read = partial(_read, columns=columns, fit=fit, drop_beams=drop_beams, **geometry)
+        read = partial(_read, columns=columns, drop_beams=drop_beams, **geometry)
         chunk: list[tuple[Path, Path, np.ndarray, np.ndarray]] = []
         for (src, dst), (_, future) in zip(pairs, prefetch(pool, read, [src for src, _ in pairs], ahead)):
             try:

@@ -9,9 +9,16 @@ Decisions:
 - **Measured data is never altered.** The output image holds the input rows ``offset::factor`` bit-exactly; the
   output point cloud is *every* input point, in input order, bit-exactly (also points that lost their pixel to
   another point, or that fall outside the low-res field of view), followed by the points unprojected from the
-  predicted rows only. Predicted pixels outside ``valid_range`` (2-80 m, FLASH/TULIP) are dropped.
+  predicted rows only. Predicted pixels outside ``valid_range`` (default 2-80 m, FLASH/TULIP) are dropped.
+- **Every predicted point has a confidence** (:mod:`flashsr.confidence`: the calibrated probability that it lies
+  within 0.5 m of a real return), the last column of every output cloud (1 for measured points).
+- **Output policy** ``keep``: ``"confident"`` (default) emits the predicted points with confidence >= 
+  :data:`KEEP_CONFIDENT`, the threshold chosen by the downstream odometry benchmark
+  (``benchmarks/bench_downstream.py``, ``benchmarks/README.md`` "Downstream"); a number sets another threshold;
+  ``"all"`` emits every prediction. Except with ``"all"``, predicted rows outside the input's measured rows (past
+  the sensor's measured vertical field of view) are never emitted. Evaluation scores the raw prediction.
 - Predicted points carry the input's extra columns (intensity, ...) as 0; with ``with_std`` one more column holds
-  the MC-dropout std in metres (0 for measured points).
+  the MC-dropout std in metres (0 for measured points), before the confidence.
 - ``drop_beams=K`` simulates a low-res sensor from a high-res scan: only points whose high-res row
   (:func:`flashsr.projection.point_rows`) is in ``offset::K`` are kept, and they are the "input" above, so the
   output can be scored against the original scan. ``K`` must equal the model's factor.
@@ -35,13 +42,14 @@ import numpy as np
 import torch
 from torch import nn
 
+from flashsr.confidence import BEYOND, DEFAULT_TABLE, ConfidenceTable, bracket_kind
 from flashsr.errors import UsageError
 from flashsr.models import create_model, is_learned, list_models
 from flashsr.models.interpolate import BASELINES
 from flashsr.models.mc_dropout import mc_filter, mc_predict
 from flashsr.models.pretrained import shipped_for, shipped_models, weights_path
-from flashsr.projection import (check_encoding, clip_range, from_network, point_rows, project, to_network,
-                                unproject)
+from flashsr.projection import (check_encoding, check_sensor_fit, clip_range, from_network, point_rows, project,
+                                to_network, unproject)
 from flashsr.sensors import DEFAULT_SENSOR, Sensor, get_sensor, sensor_from_dict
 from flashsr.surface import edge_pixels
 
@@ -66,6 +74,37 @@ def _reason(e: BaseException) -> str:
     """The first sentence of ``e``'s message (torch's load errors run to a paragraph), else its type name."""
     text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
     return text.split(". ", 1)[0]
+
+
+def check_range(valid_range: tuple[float, float]) -> tuple[float, float]:
+    """``(min, max)`` metres of emitted predictions, checked: ``0 <= min < max`` (``ValueError`` otherwise)."""
+    lo, hi = (float(v) for v in valid_range)
+    if not 0.0 <= lo < hi:
+        raise ValueError(f"the valid range needs 0 <= MIN < MAX metres, got {lo:g} {hi:g}")
+    return lo, hi
+
+
+#: Share of a scan's points off the low-res rows above which it is taken for a full-resolution scan.
+MAX_OFF_ROWS = 0.5
+
+
+def check_scan(points: np.ndarray, sensor: Sensor, factor: int, offset: int, drop_beams: int | None,
+               where: "str | Path") -> None:
+    """Refuse (:class:`~flashsr.io.ScanFileError` naming ``where``) a scan that does not fit the run: another
+    sensor's (:func:`~flashsr.projection.check_sensor_fit`: the high-res ``sensor`` with ``drop_beams``, else its
+    low-res rows), or, without ``drop_beams``, a full-resolution scan of ``sensor`` (over :data:`MAX_OFF_ROWS` of
+    its points on the rows the model predicts: up-sampling it would add points where lasers measured).
+    :meth:`Upsampler.upsample_batch`, ``flashsr upsample`` and ``flashsr stream`` all check this way."""
+    from flashsr.io import ScanFileError
+
+    check_sensor_fit(points, sensor if drop_beams else sensor.low_res(factor, offset), where)
+    if not drop_beams and len(points):
+        rows = point_rows(points, sensor)
+        off = float(np.mean((rows >= 0) & (rows % factor != offset)))
+        if off > MAX_OFF_ROWS:
+            raise ScanFileError(where, f"{off:.0%} of its points lie on rows the model predicts: a full-resolution "
+                                       f"{sensor.name} scan? pass drop_beams={factor} (--drop-beams {factor}) to "
+                                       f"up-sample its rows {offset}::{factor}")
 
 
 #: Vertical field of view a checkpoint tolerates between its training sensor and the one it is applied to, deg.
@@ -116,17 +155,41 @@ def model_upscale(model: nn.Module, default: int = 4) -> int:
     return int(upscale or default)
 
 
+#: The default output policy's confidence threshold (module docstring), chosen with
+#: ``benchmarks/bench_downstream.py``.
+KEEP_CONFIDENT = 0.7
+
+
+def keep_threshold(keep: "str | float") -> float | None:
+    """The confidence threshold of an output policy (``"all"``: None, ``"confident"``: :data:`KEEP_CONFIDENT`, a
+    number in [0, 1]: itself); ``ValueError`` for anything else."""
+    if keep == "all":
+        return None
+    if keep == "confident":
+        return KEEP_CONFIDENT
+    try:
+        value = float(keep)
+    except (TypeError, ValueError):
+        value = float("nan")
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"keep must be 'confident', 'all' or a confidence threshold in [0, 1], got {keep!r}")
+    return value
+
+
 @dataclass
 class Prediction:
     """Result of :meth:`Upsampler.predict`.
 
     Attributes:
-        range: ``(B, H, W)`` float32 metres; measured rows are the input, predicted pixels are 0 or in
-            ``valid_range``.
+        range: ``(B, H, W)`` float32 metres; measured rows are the input, predicted pixels are 0 (not emitted:
+            empty, outside ``valid_range`` or dropped by the output policy) or in ``valid_range``.
+        confidence: ``(B, H, W)`` float32 in [0, 1] (:mod:`flashsr.confidence`): 1 on measured rows, 0 where
+            ``range`` is 0.
         std: ``(B, H, W)`` float32 MC-dropout std in metres (0 on measured rows), or None without MC dropout.
     """
 
     range: np.ndarray
+    confidence: np.ndarray
     std: np.ndarray | None = None
 
 
@@ -148,13 +211,16 @@ class Upsampler:
         edge_filter: when set, predicted pixels between two measured rows whose relative range jump
             (:func:`flashsr.surface.bracket_jump`) exceeds it are dropped (the floating-point remedy; its measured
             effect is in ``benchmarks/README.md``). None: off.
+        keep: the output policy (module docstring): ``"confident"``, ``"all"`` or a confidence threshold.
+        confidence: the model's confidence table (shipped models: their own, from the catalogue).
     """
 
     def __init__(self, model: nn.Module, *, sensor: "Sensor | str | dict" = DEFAULT_SENSOR,
                  factor: int | None = None, offset: int = 0, device: "str | torch.device" = "cpu",
                  amp: bool = False, valid_range: tuple[float, float] = (2.0, 80.0),
                  input_window: tuple[float, float] | None = None, encoding: str = "log",
-                 edge_filter: float | None = None) -> None:
+                 edge_filter: float | None = None, keep: "str | float" = "confident",
+                 confidence: ConfidenceTable = DEFAULT_TABLE) -> None:
         self.device = torch.device(device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device {device!r} requested but CUDA is not available")
@@ -162,7 +228,9 @@ class Upsampler:
         self.sensor = get_sensor(sensor)
         self.factor = factor or model_upscale(model)
         self.offset, self.amp = offset, amp
-        self.valid_range, self.input_window = valid_range, input_window
+        self.valid_range, self.input_window = check_range(valid_range), input_window
+        keep_threshold(keep)
+        self.keep, self.confidence = keep, confidence
         self.encoding = check_encoding(encoding)
         self.edge_filter = edge_filter
         self._compiled: nn.Module | None = None
@@ -267,7 +335,10 @@ class Upsampler:
             return cls.from_checkpoint(spec, device=device, amp=amp, sensor=sensor)
         name = str(spec)
         if name in shipped_models():
-            return cls.from_checkpoint(weights_path(name), device=device, amp=amp, sensor=sensor)
+            up = cls.from_checkpoint(weights_path(name), device=device, amp=amp, sensor=sensor)
+            if "confidence" in shipped_models()[name]:
+                up.confidence = ConfidenceTable.from_dict(shipped_models()[name]["confidence"])
+            return up
         if name in BASELINES:
             return cls.from_name(name, device=device, amp=amp, sensor=sensor or DEFAULT_SENSOR)
         if name in list_models():
@@ -311,11 +382,11 @@ class Upsampler:
         return pred, std
 
     def predict(self, low_m: np.ndarray, *, mc_samples: int = 0, max_rel_std: float = 0.03,
-                mc_batch: int = 8) -> Prediction:
+                mc_batch: int = 8, keep: "str | float | None" = None) -> Prediction:
         """Up-sample ``(B, h, W)`` (or ``(h, W)``) low-res range images in metres; see :class:`Prediction`.
 
-        The raw prediction (:meth:`predict_raw`) is kept within ``valid_range`` and the measured rows are copied
-        back exactly.
+        The raw prediction (:meth:`predict_raw`) is kept within ``valid_range``, the output policy ``keep``
+        (default: the Upsampler's) applied and the measured rows copied back exactly.
         """
         low = np.asarray(low_m, dtype=np.float32)
         low = low[None] if low.ndim == 2 else low
@@ -323,17 +394,25 @@ class Upsampler:
             raise ValueError(f"expected (h, W) or (B, h, W) range images, got shape {low.shape}")
         pred, std = self.predict_raw(torch.from_numpy(low), mc_samples=mc_samples, max_rel_std=max_rel_std,
                                      mc_batch=mc_batch)
-        return self.finish(low, pred, std)
+        return self.finish(low, pred, std, keep=keep)
 
-    def finish(self, low_m: np.ndarray, raw: torch.Tensor, std: torch.Tensor | None = None) -> Prediction:
+    def finish(self, low_m: np.ndarray, raw: torch.Tensor, std: torch.Tensor | None = None, *,
+               keep: "str | float | None" = None) -> Prediction:
         """The last step of :meth:`predict`: a raw prediction ``(B, H, W)`` metres (:meth:`predict_raw`) kept
-        within ``valid_range``, with the measured rows of ``low_m`` ``(B, h, W)`` copied back (std 0 there)."""
+        within ``valid_range``, the output policy ``keep`` (default: the Upsampler's) applied, with the measured
+        rows of ``low_m`` ``(B, h, W)`` copied back (std 0, confidence 1 there)."""
         pred = clip_range(raw, *self.valid_range).cpu().numpy()
+        kind = bracket_kind(low_m, self.factor, self.offset)
+        confidence = self.confidence.lookup(kind)
+        threshold = keep_threshold(self.keep if keep is None else keep)
+        if threshold is not None:
+            pred[(confidence < threshold) | (kind == BEYOND)] = 0.0
         pred[:, self.offset::self.factor] = low_m
+        confidence[pred <= 0] = 0.0
         if std is not None:
             std = std.cpu().numpy()
             std[:, self.offset::self.factor] = 0.0
-        return Prediction(pred, std)
+        return Prediction(pred, confidence, std)
 
     def upsample_image(self, low_m: np.ndarray, **mc) -> np.ndarray:
         """``(h, W)`` -> ``(H, W)`` (or ``(B, h, W)`` -> ``(B, H, W)``) metres; ``mc`` as in :meth:`predict`."""
@@ -350,7 +429,8 @@ class Upsampler:
 
     def upsample_batch(self, frames: Sequence[np.ndarray], *, sensor: "Sensor | str | dict | None" = None,
                        drop_beams: int | None = None, mc_samples: int = 0, max_rel_std: float = 0.03,
-                       with_std: bool = False, batch: int = 8) -> list[np.ndarray]:
+                       with_std: bool = False, batch: int = 8,
+                       keep: "str | float | None" = None) -> list[np.ndarray]:
         """Up-sample several scans, ``batch`` frames per forward pass; returns one array per frame.
 
         Args:
@@ -360,21 +440,29 @@ class Upsampler:
                 ``sensor.low_res(factor, offset)``.
             drop_beams: keep only high-res rows ``offset::drop_beams`` of each scan first (see module docstring).
             mc_samples, max_rel_std: MC dropout (see :meth:`predict`).
-            with_std: append the MC std (metres) as a last column.
+            with_std: append the MC std (metres) as a column before the confidence.
+            keep: the output policy (default: the Upsampler's, see the module docstring).
 
         Returns:
-            per frame ``(N_i + P_i, C [+1])`` float32: the input points bit-exactly, then ``P_i`` predicted points.
+            per frame ``(N_i + P_i, C [+1] + 1)`` float32: the input points bit-exactly, then ``P_i`` predicted
+            points; the last column is the confidence (1 for the input points).
+
+        Raises:
+            ScanFileError: a frame that does not fit (:func:`check_scan`: another sensor's, or a high-res scan
+                without ``drop_beams``), named ``frame <i>``.
         """
         sensor = self.checked_sensor(sensor, drop_beams=drop_beams, mc_samples=mc_samples, with_std=with_std)
+        for i, p in enumerate(frames):
+            check_scan(np.asarray(p), sensor, self.factor, self.offset, drop_beams, f"frame {i}")
         inputs = [low_res_input(p, sensor, self.factor, self.offset, drop_beams) for p in frames]
         out: list[np.ndarray] = []
         for start in range(0, len(inputs), batch):
             chunk = inputs[start:start + batch]
             pred = self.predict(np.stack([image for _, image in chunk]), mc_samples=mc_samples,
-                                max_rel_std=max_rel_std)
+                                max_rel_std=max_rel_std, keep=keep)
             for i, (points, _) in enumerate(chunk):
                 std = pred.std[i] if with_std else None
-                out.append(self.merge_points(points, pred.range[i], std, sensor))
+                out.append(self.merge_points(points, pred.range[i], pred.confidence[i], std, sensor))
         return out
 
     def checked_sensor(self, sensor: "Sensor | str | dict | None", *, drop_beams: int | None = None,
@@ -394,10 +482,10 @@ class Upsampler:
         """Up-sample one scan; keyword arguments as in :meth:`upsample_batch`."""
         return self.upsample_batch([points], **kwargs)[0]
 
-    def merge_points(self, points: np.ndarray, range_m: np.ndarray, std: np.ndarray | None,
-                     sensor: Sensor) -> np.ndarray:
+    def merge_points(self, points: np.ndarray, range_m: np.ndarray, confidence: np.ndarray,
+                     std: np.ndarray | None, sensor: Sensor) -> np.ndarray:
         """:func:`merge_points` with this model's factor and offset."""
-        return merge_points(points, range_m, std, sensor, self.factor, self.offset)
+        return merge_points(points, range_m, confidence, std, sensor, self.factor, self.offset)
 
 
 def keep_rows(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0) -> np.ndarray:
@@ -415,18 +503,22 @@ def low_res_input(points: np.ndarray, sensor: Sensor, factor: int, offset: int =
     return points, project(points, sensor.low_res(factor, offset)).range
 
 
-def merge_points(points: np.ndarray, range_m: np.ndarray, std: np.ndarray | None, sensor: Sensor, factor: int,
-                 offset: int = 0) -> np.ndarray:
+def merge_points(points: np.ndarray, range_m: np.ndarray, confidence: np.ndarray, std: np.ndarray | None,
+                 sensor: Sensor, factor: int, offset: int = 0) -> np.ndarray:
     """The low-res input ``points (N, C)`` bit-exactly, followed by the points of the predicted rows (all but
-    ``offset::factor``) of ``range_m (H, W)`` metres on ``sensor``, with zeros in the extra columns and the MC
-    ``std (H, W)`` metres appended as a last column when given: ``(N + P, C [+1])`` float32."""
+    ``offset::factor``) of ``range_m (H, W)`` metres on ``sensor``, with zeros in the extra columns, the MC
+    ``std (H, W)`` metres appended when given, and ``confidence (H, W)`` as the last column (1 for the input
+    points): ``(N + P, C [+1] + 1)`` float32."""
     predicted = range_m.copy()
     predicted[offset::factor] = 0.0
     new = unproject(predicted, sensor)
+    kept = predicted > 0
     n, c = points.shape
-    out = np.zeros((n + len(new), c + (std is not None)), np.float32)
+    out = np.zeros((n + len(new), c + (std is not None) + 1), np.float32)
     out[:n, :c] = points
     out[n:, :3] = new
     if std is not None:
-        out[n:, -1] = std[predicted > 0]
+        out[n:, -2] = std[kept]
+    out[:n, -1] = 1.0
+    out[n:, -1] = confidence[kept]
     return out

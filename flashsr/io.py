@@ -164,6 +164,8 @@ def _pick_xyzi(path: Path, names: list[str], table: np.ndarray) -> np.ndarray:
         if inten in names:
             cols.append(table[:, names.index(inten)])
             break
+    if "confidence" in names:  # an up-sampled cloud: x, y, z, intensity (0 when absent), confidence
+        cols += [np.zeros(len(table))] * (4 - len(cols)) + [table[:, names.index("confidence")]]
     return np.stack(cols, axis=1)
 
 
@@ -223,13 +225,15 @@ def _read_pcd(path: Path) -> np.ndarray:
     return _pick_xyzi(path, flat, table)
 
 
-def _field_names(columns: int) -> list[str]:
-    """Names of the columns flashsr writes: x, y, z, intensity, extra0, extra1, ..."""
+def _field_names(columns: int, confidence: bool = False) -> list[str]:
+    """Names of the columns flashsr writes: x, y, z, intensity, extra0, extra1, ..., and ``confidence`` for the
+    last column of an up-sampled cloud (``confidence=True``)."""
+    if confidence:
+        return _field_names(columns - 1) + ["confidence"]
     return ["x", "y", "z", "intensity"][:columns] + [f"extra{i}" for i in range(columns - 4)]
 
 
-def _write_pcd(f, points: np.ndarray) -> None:
-    names = _field_names(points.shape[1])
+def _write_pcd(f, points: np.ndarray, names: list[str]) -> None:
     c = len(names)
     header = ("# .PCD v0.7 - written by flashsr\nVERSION 0.7\n"
               f"FIELDS {' '.join(names)}\nSIZE {' '.join(['4'] * c)}\nTYPE {' '.join(['F'] * c)}\n"
@@ -298,8 +302,7 @@ def _read_ply(path: Path) -> np.ndarray:
     return _pick_xyzi(path, names, table)
 
 
-def _write_ply(f, points: np.ndarray) -> None:
-    names = _field_names(points.shape[1])
+def _write_ply(f, points: np.ndarray, names: list[str]) -> None:
     header = "ply\nformat binary_little_endian 1.0\ncomment written by flashsr\n" \
              f"element vertex {len(points)}\n" + "".join(f"property float {n}\n" for n in names) + "end_header\n"
     f.write(header.encode("ascii"))
@@ -315,16 +318,16 @@ def _check_laz() -> None:
         raise ValueError("writing .laz needs a LAZ backend for laspy (pip install 'laspy[lazrs]'); or write .las")
 
 
-def _write_las(f, points: np.ndarray, compress: bool) -> None:
+def _write_las(f, points: np.ndarray, names: list[str], compress: bool) -> None:
     """LAS 1.4, point format 6: x, y, z at 0.1 mm resolution; ``intensity`` (uint16) is column 3 times 65535 when
     every value lies in [0, 1] (LAS intensities are normalised to 16 bits), else rounded and clipped to 0-65535;
-    further columns are float32 extra dimensions ``extra0``, ``extra1``, ..."""
+    further columns are float32 extra dimensions named by ``names`` (``extra0``, ..., ``confidence``)."""
     import laspy
 
     las = laspy.LasData(laspy.LasHeader(point_format=6, version="1.4"))
     las.header.scales = np.full(3, 1e-4)
     las.header.offsets = np.floor(points[:, :3].min(axis=0)) if len(points) else np.zeros(3)
-    names = _field_names(points.shape[1])[4:]
+    names = names[4:]
     las.add_extra_dims([laspy.ExtraBytesParams(name=n, type=np.float32) for n in names])
     las.x, las.y, las.z = (points[:, i].astype(np.float64) for i in range(3))
     if points.shape[1] > 3:
@@ -370,12 +373,16 @@ def write_text_atomic(path: "str | Path", text: str, *, overwrite: bool = True) 
         f.write(text.encode("utf-8"))
 
 
-def write_scan(path: "str | Path", points: np.ndarray, *, overwrite: bool = False) -> Path:
+def write_scan(path: "str | Path", points: np.ndarray, *, overwrite: bool = False,
+               confidence: bool = False) -> Path:
     """Write ``(N, >=3)`` points to ``path`` (format by suffix), atomically.
 
-    ``.bin`` always holds 4 float32 columns (x, y, z, intensity; intensity 0 when absent, extra columns dropped)
-    so that KITTI readers accept it; ``.pcd``/``.ply``/``.npy`` keep every column; ``.las``/``.laz`` as in
-    :func:`_write_las`. Existing files are never replaced unless ``overwrite=True``.
+    ``.bin`` holds 4 float32 columns (x, y, z, intensity; intensity 0 when absent, extra columns dropped) so that
+    KITTI readers accept it; ``.pcd``/``.ply``/``.npy`` keep every column; ``.las``/``.laz`` as in
+    :func:`_write_las`. ``confidence=True`` (an up-sampled cloud, whose last column is the confidence) names that
+    column ``confidence`` in every format that names its fields; ``.bin`` stays KITTI's 4 columns (every KITTI
+    reader, KISS-ICP's included, reads N x 4), so it carries no confidence: write ``.npy``, ``.pcd``, ``.ply`` or
+    ``.las`` for it. Existing files are never replaced unless ``overwrite=True``.
     """
     path = Path(path)
     points = np.asarray(points, dtype=np.float32)
@@ -384,19 +391,21 @@ def write_scan(path: "str | Path", points: np.ndarray, *, overwrite: bool = Fals
     kind = scan_suffix(path)
     if kind == ".laz":
         _check_laz()
+    names = _field_names(points.shape[1], confidence)
     with atomic_write(path, overwrite=overwrite) as f:
         if kind == ".bin":
             out = np.zeros((len(points), 4), dtype="<f4")
-            out[:, : min(4, points.shape[1])] = points[:, :4]
+            base = points[:, :-1] if confidence else points
+            out[:, : min(4, base.shape[1])] = base[:, :4]
             f.write(out.tobytes())
         elif kind == ".npy":
             np.save(f, points)
         elif kind == ".pcd":
-            _write_pcd(f, points)
+            _write_pcd(f, points, names)
         elif kind == ".ply":
-            _write_ply(f, points)
+            _write_ply(f, points, names)
         elif kind in (".las", ".laz"):
-            _write_las(f, points, compress=kind == ".laz")
+            _write_las(f, points, names, compress=kind == ".laz")
         else:
             raise ValueError(f"{path}: cannot write format {kind!r}; use .bin, .pcd, .ply, .npy or .las")
     return path

@@ -383,7 +383,7 @@ def test_ctrl_c_ends_with_one_line_and_a_rerun_resumes(tmp_path):
         os.link(src / "000000.bin", src / f"{i:06d}.bin")
     before = snapshot(src)
     cmd = [sys.executable, "-m", "flashsr.cli", "upsample", str(src), "-o", str(out), "--model", "bilinear_skip",
-           "--batch", "1"]
+           "--batch", "1", "--drop-beams", "4"]  # a random cloud has points on every row: a high-res scan
     child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     while child.poll() is None and not any(out.glob("*.bin")) and time.monotonic() < deadline:

@@ -214,7 +214,7 @@ def test_mae_is_taken_on_the_raw_prediction_of_a_learned_model(tmp_path):
     gt_t = torch.from_numpy(gt)
     low = downsample(gt_t, 4)[None]
     raw, _ = up.predict_raw(low)
-    finished = torch.from_numpy(up.finish(low.numpy(), raw).range)
+    finished = torch.from_numpy(up.finish(low.numpy(), raw, keep="all").range)
     assert metrics["mae"] == pytest.approx(evaluate_frame(raw[0], gt_t, sensor, "tulip", 4)["mae"], rel=1e-6)
     assert evaluate_frame(finished[0], gt_t, sensor, "tulip", 4)["mae"] < 0.9 * metrics["mae"]  # tells them apart
 

@@ -15,11 +15,14 @@ def _rows_as_bytes(points: np.ndarray) -> set[bytes]:
 
 
 def _check_output(up: Upsampler, kept: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """Input first and bit-exact; returns the predicted points, which must lie within 2-80 m."""
-    assert out.dtype == np.float32 and out.shape[1] == kept.shape[1]
-    assert out[:len(kept)].tobytes() == kept.tobytes()
-    assert _rows_as_bytes(kept) <= _rows_as_bytes(out)
+    """Input first and bit-exact with confidence 1, then the predicted points, which must lie within 2-80 m with
+    a confidence in (0, 1]; returns the predicted points without their confidence."""
+    assert out.dtype == np.float32 and out.shape[1] == kept.shape[1] + 1
+    assert out[:len(kept), :-1].tobytes() == kept.tobytes() and (out[:len(kept), -1] == 1).all()
+    assert _rows_as_bytes(kept) <= _rows_as_bytes(out[:, :-1])
     new = out[len(kept):]
+    assert ((new[:, -1] > 0) & (new[:, -1] <= 1)).all()
+    new = new[:, :-1]
     dist = np.linalg.norm(new[:, :3], axis=1)
     assert ((dist > 1.99) & (dist < 80.01)).all()
     assert (new[:, 3:] == 0).all()
@@ -28,7 +31,7 @@ def _check_output(up: Upsampler, kept: np.ndarray, out: np.ndarray) -> np.ndarra
 
 def test_bicubic_drop_beams_gives_4x_returns_and_keeps_input(kitti_scan):
     up = Upsampler.from_name("bicubic")
-    out = up.upsample(kitti_scan, drop_beams=4)
+    out = up.upsample(kitti_scan, drop_beams=4, keep="all")
     kept = up.keep_beams(kitti_scan, SENSOR, 4)
     assert 0.2 * len(kitti_scan) < len(kept) < 0.3 * len(kitti_scan)
     new = _check_output(up, kept, out)
@@ -80,7 +83,7 @@ def test_mc_dropout_filters_uncertain_points_and_returns_std(kitti_scan):
     kept = up.keep_beams(kitti_scan, SENSOR, 4)
     torch.manual_seed(0)
     out = up.upsample(kept, mc_samples=4, max_rel_std=0.03, with_std=True)
-    assert out.shape[1] == kept.shape[1] + 1
+    assert out.shape[1] == kept.shape[1] + 2  # the std, then the confidence
     assert out[:len(kept), :4].tobytes() == kept.tobytes() and (out[:len(kept), 4] == 0).all()
     new = out[len(kept):]
     assert (new[:, 4] <= 0.03 * np.linalg.norm(new[:, :3], axis=1) + 1e-3).all()
@@ -144,9 +147,9 @@ def test_native_azimuth_resolution_gives_about_four_times_the_points(real_data):
     wide = dataclasses.replace(get_sensor("kitti-tulip"), name="kitti-tulip-2048", width=2048)
     up = Upsampler.load("bicubic", sensor=wide.to_dict())
     kept = up.keep_beams(pts, wide, 4)
-    out = up.upsample(pts, drop_beams=4)
+    out = up.upsample(pts, drop_beams=4, keep="all")
     assert 3.4 < len(out) / len(kept) < 4.5
-    assert np.array_equal(out[: len(kept)], kept)  # the measured points come first, bit-exactly
+    assert np.array_equal(out[: len(kept), :4], kept)  # the measured points come first, bit-exactly
 
 
 class _CoinFlip(torch.nn.Module):

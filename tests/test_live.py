@@ -159,8 +159,8 @@ def test_realtime_replay_publishes_every_rotation(hdl32, upsampler, tmp_path):
     assert stats.packets == stats.packets_sent == 876 and len(stats.latencies_s) == n
     assert [f.index for f in frames] == list(range(n))
     assert [len(m.data) // 16 for m in sparse] == [len(r.points) for r in reference] == [f.points_in for f in frames]
-    assert [len(m.data) // 16 for m in dense] == [f.points_out for f in frames]
-    assert all(f.points_out > 2 * f.points_in and 0 < f.compute_s <= f.latency_s < 10 for f in frames)
+    assert [len(m.data) // 20 for m in dense] == [f.points_out for f in frames]  # x, y, z, intensity, confidence
+    assert all(f.points_out > 1.5 * f.points_in and 0 < f.compute_s <= f.latency_s < 10 for f in frames)
     first = np.frombuffer(sparse[0].data, np.float32).reshape(-1, 4)
     assert np.array_equal(first, reference[0].points[:, :4])  # the points as decoded from the file
     cloud = dense[0]

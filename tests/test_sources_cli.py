@@ -21,15 +21,16 @@ def test_every_capture_upsamples_to_full_rotations_that_keep_the_decoded_points(
                                                                                  capture, reference, extra):
     out = tmp_path / "out"
     args = ["upsample", str(real_data / "pcap" / capture), "-o", str(out), "--model", "bilinear_skip",
-            "--format", "npy", *extra]
+            "--format", "npy", "--keep", "all", *extra]
     assert main(args) == 0
     stem = capture[: -len(".pcap")]
     files = sorted(out.glob(f"{stem}_r*.npy"))
     assert files and files[0].name == f"{stem}_r000000.npy"
     ref = np.fromfile(real_data / reference, dtype=np.float32).reshape(-1, 5)
-    dense = np.load(files[0])  # all five columns: x, y, z, intensity, ring
+    dense = np.load(files[0])  # x, y, z, intensity, ring, then the confidence
     assert len(dense) > 1.5 * len(ref)  # the predicted rows were added ...
-    np.testing.assert_array_equal(dense[: len(ref)], ref)  # ... after the rotation's own points, bit for bit
+    np.testing.assert_array_equal(dense[: len(ref), :5], ref)  # ... after the rotation's own points, bit for bit
+    assert (dense[: len(ref), 5] == 1).all() and ((dense[len(ref):, 5] > 0) & (dense[len(ref):, 5] <= 1)).all()
     text = capsys.readouterr().out
     assert f"written {len(files)} rotation(s), skipped 0 existing" in text and "partial one(s) dropped" in text
     assert main(args) == 0  # a rerun resumes: every finished rotation is kept

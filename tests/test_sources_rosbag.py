@@ -64,7 +64,7 @@ def test_real_bag_copied_intact_plus_upsampled_topic(bags: Path, tmp_path: Path,
     assert [m[1] for m in added] == [rb.POINTCLOUD2] * count
     assert [m[2] for m in added] == [c.timestamp_ns for c in clouds]
     for cloud, msg in zip(clouds, _decoded(dst, out_topic)):
-        assert [f.name for f in msg.fields] == ["x", "y", "z", "intensity"]
+        assert [f.name for f in msg.fields] == ["x", "y", "z", "intensity", "confidence"]
         assert (rb._stamp_ns(msg.header), msg.header.frame_id) == (cloud.stamp_ns, cloud.frame_id)
         back = rb._cloud_from_pointcloud2(msg, "out", 0, 0).points
         np.testing.assert_array_equal(back, cloud.points[::3])

@@ -51,7 +51,8 @@ def test_folder_with_corrupt_files(scans, tmp_path, capsys):
     kept = Upsampler.from_name("bicubic").keep_beams(src, get_sensor("kitti-tulip"), 4)
     res = read_scan(out / written[0])
     assert res[:len(kept)].tobytes() == kept.tobytes()  # measured points first, bit-exactly
-    assert 2 * len(kept) < len(res) < 3 * len(kept)  # 3 predicted per low-res pixel, ~1.8 input points per pixel
+    # 3 predicted per low-res pixel, ~1.8 input points per pixel; the default policy emits the confident ones
+    assert 1.5 * len(kept) < len(res) < 3 * len(kept)
 
 
 def test_refuses_to_overwrite_inputs_or_outputs(scans, tmp_path, capsys):
@@ -82,7 +83,7 @@ def test_write_std_needs_mc_and_a_wide_format(scans, tmp_path, capsys):
     assert main(["upsample", str(good), "-o", str(tmp_path / "o"), "--model", str(ckpt), "--write-std",
                  "--mc-samples", "2", "--format", "npy", "--drop-beams", "4"]) == 0
     pts = np.load(tmp_path / "o" / "kitti_raw_seqA_0000000000.npy")
-    assert pts.shape[1] == 5 and (pts[:, 4] >= 0).all()
+    assert pts.shape[1] == 6 and (pts[:, 4] >= 0).all()  # x, y, z, intensity, std, confidence
 
 
 def test_an_untrained_learned_model_is_refused_and_not_checkpoints_say_why(scans, tmp_path, capsys):

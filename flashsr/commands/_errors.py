@@ -4,6 +4,7 @@ Verbs validate every argument with these first, then compute.
 """
 from __future__ import annotations
 
+import argparse
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -152,3 +153,32 @@ def load_upsampler(spec: str, **kwargs) -> "Upsampler":
         return Upsampler.load(spec, **kwargs)
     except (ValueError, KeyError, OSError, TypeError) as e:
         raise UsageError(f"--model {spec}: {first_line(e)}") from None
+
+
+def add_output_policy(p: argparse.ArgumentParser) -> None:
+    """``--keep`` and ``--range``: the output policy of :class:`flashsr.infer.Upsampler` (upsample, stream)."""
+    from flashsr.infer import KEEP_CONFIDENT
+
+    p.add_argument("--keep", default="confident", metavar="POLICY",
+                   help="predicted points emitted: 'confident' (default: confidence >= "
+                        f"{KEEP_CONFIDENT}, chosen by the downstream odometry benchmark, within the measured "
+                        "vertical field of view), a threshold in [0, 1], or 'all' (every prediction)")
+    p.add_argument("--range", nargs=2, type=float, default=None, metavar=("MIN", "MAX"),
+                   help="emit predicted points from MIN to MAX metres (default: the model's, 2-80 m for the "
+                        "shipped models)")
+
+
+def apply_output_policy(upsampler: "Upsampler", args: argparse.Namespace) -> None:
+    """Set ``--keep`` and ``--range`` on ``upsampler``; a value that does not fit is a :class:`UsageError`."""
+    from flashsr.infer import check_range, keep_threshold
+
+    try:
+        keep_threshold(args.keep)
+    except ValueError as e:
+        raise UsageError(f"--keep {args.keep}: {first_line(e)}") from None
+    upsampler.keep = args.keep
+    if args.range is not None:
+        try:
+            upsampler.valid_range = check_range(args.range)
+        except ValueError as e:
+            raise UsageError(f"--range: {first_line(e)}") from None

@@ -114,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{label}: {metrics} ({args.protocol} protocol{f', MC({mc})' if mc else ''})")
         print(f"{label} by surface: {surface}")
         low = downsample(gt, factor, offset).cpu().numpy()[None]
-        shown = up.finish(low, raw[None], None if std is None else std[None])
+        shown = up.finish(low, raw[None], None if std is None else std[None], keep="all")
         panels.append(Panel(f"{label}: {metrics}; {surface}{f'; MC({mc}) mean, LiDAR-SR filter' if mc else ''}",
                             shown.range[0], None if shown.std is None else shown.std[0]))
     comparison_figure(args.out, gt.cpu().numpy(), panels, factor=factor, offset=offset,

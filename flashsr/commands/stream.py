@@ -15,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from flashsr.commands._errors import UsageError, WorkError, first_line
+from flashsr.commands._errors import UsageError, WorkError, add_output_policy, apply_output_policy, first_line
 
 VELODYNE_PORT, OUSTER_PORT = 2368, 7502
 
@@ -47,6 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="torch.compile the model before the first packet (tens of seconds on a small CPU), then "
                         "each rotation runs faster (benchmarks/README.md)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --mcap file")
+    add_output_policy(p)
     p.add_argument("-v", "--verbose", action="store_true", help="one line per published frame on stderr")
 
 
@@ -158,6 +159,7 @@ def run(args: argparse.Namespace) -> int:
         upsampler = Upsampler.load(name, device=args.device)
     except (FileNotFoundError, ValueError) as e:
         raise UsageError(f"--model {first_line(e)}") from None
+    apply_output_policy(upsampler, args)
     if args.compile:
         upsampler.compile()  # compiles in live.run's warm-up, before the receiver starts
     default_port = OUSTER_PORT if family == "ouster" else VELODYNE_PORT

@@ -15,8 +15,9 @@ import numpy as np
 from tqdm import tqdm
 
 from flashsr.batch import plan_outputs, upsample_files
-from flashsr.commands._errors import (UsageError, WorkError, check_at_least, check_columns, check_device,
-                                      check_out_dir, first_line, load_capture, load_sensor, load_upsampler)
+from flashsr.commands._errors import (UsageError, WorkError, add_output_policy, apply_output_policy, check_at_least,
+                                      check_columns, check_device, check_out_dir, first_line, load_capture,
+                                      load_sensor, load_upsampler)
 from flashsr.infer import SensorMismatch, Upsampler, target_sensor
 from flashsr.io import output_name, write_scan
 from flashsr.models.mc_dropout import dropout_layers
@@ -59,6 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="redo existing outputs (default: keep and skip them, so a rerun resumes; never inputs)")
     p.add_argument("--topic", default=None, help="ROS bag input: the cloud topic (PointCloud2, VelodyneScan or "
                                                  "Ouster packets; default: the bag's only one)")
+    add_output_policy(p)
     p.add_argument("--out-topic", default=None, help="ROS bag input: topic of the up-sampled clouds (default "
                                                      "<topic>_upsampled, <namespace>/flashsr/points for packets)")
 
@@ -90,6 +92,7 @@ def _check_options(args: argparse.Namespace) -> None:
 def _load(args: argparse.Namespace, sensor: "Sensor | None") -> Upsampler:
     """The model, refused (:class:`UsageError`) when ``--drop-beams`` or ``--mc-samples`` does not fit it."""
     upsampler = load_upsampler(args.model, device=args.device, amp=args.amp, sensor=sensor)
+    apply_output_policy(upsampler, args)
     if args.compile:
         upsampler.compile()
     if args.drop_beams is not None and args.drop_beams != upsampler.factor:
@@ -154,7 +157,7 @@ def _run_captures(args: argparse.Namespace) -> int:
                                              drop_beams=args.drop_beams, mc_samples=args.mc_samples,
                                              max_rel_std=args.max_rel_std, with_std=args.write_std, batch=args.batch)
             for (_, path), points in zip(pending, dense):
-                write_scan(path, points, overwrite=True)
+                write_scan(path, points, overwrite=True, confidence=True)
             bar.update(len(pending))
             pending.clear()
 

@@ -191,14 +191,14 @@ def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publi
         receiver: the bound socket; a replay needs one made with ``end_on_empty=True``.
         decode: :func:`velodyne_decoder` or :func:`ouster_decoder` (any ``packets -> rotations``).
         upsampler: an :class:`~flashsr.infer.Upsampler` (``factor``, ``offset``, ``upsample``); each rotation is
-            up-sampled to its sensor made denser (:meth:`flashsr.sensors.Sensor.high_res`). One point is up-sampled first, as a warm-up.
+            up-sampled to its sensor made denser (:meth:`flashsr.sensors.Sensor.high_res`). An empty scan is up-sampled first, as a warm-up.
         publisher: where the clouds go; ``frame_id`` (default: the rotation's sensor name) is their frame.
         policy: ``"drop-oldest"`` or ``"block"`` (:mod:`flashsr.stream`).
         replay_packets: ``(capture time s, payload)`` to send to the receiver's port on 127.0.0.1 from a thread
             (:func:`~flashsr.live.udp.replay`), ``realtime`` or as fast as the receiver reads.
         on_frame: called with each published frame's :class:`FrameLog`.
     """
-    upsampler.upsample(np.array([[10.0, 0.0, 0.0, 0.0]], np.float32))  # warm-up: the first rotation pays no set-up
+    upsampler.upsample(np.zeros((0, 4), np.float32))  # warm-up (an empty scan): the first rotation pays no set-up
     stats, rotations, stop = LiveStats(), _Rotations(), threading.Event()
     threads = [threading.Thread(target=_receive, args=(receiver, decode, rotations, stats),
                                 name="flashsr-receive", daemon=True)]

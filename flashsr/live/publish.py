@@ -1,7 +1,8 @@
 """Publish point clouds as Foxglove ``foxglove.PointCloud`` messages: live over foxglove-sdk's WebSocket server
 and/or into an MCAP file.
 
-Each cloud is one message: fields ``x, y, z, intensity`` float32 (16-byte stride), ``frame_id`` the sensor's,
+Each cloud is one message: fields ``x, y, z, intensity`` float32 (16-byte stride; the up-sampled cloud adds
+``confidence``, 20-byte stride), ``frame_id`` the sensor's,
 ``timestamp`` the rotation stamp, an identity pose. The MCAP file is written to a temporary file beside the
 output and renamed onto it by :meth:`Publisher.close`, so the output path only ever holds a complete file.
 """
@@ -21,24 +22,31 @@ from foxglove.messages import (PackedElementField, PackedElementFieldNumericType
 DENSE_TOPIC = "/flashsr/points"
 SPARSE_TOPIC = "/flashsr/points_sparse"
 
-_FIELDS = [PackedElementField(name=name, offset=4 * i, type=PackedElementFieldNumericType.Float32)
-           for i, name in enumerate(("x", "y", "z", "intensity"))]
+def _fields(names: tuple[str, ...]) -> list[PackedElementField]:
+    return [PackedElementField(name=name, offset=4 * i, type=PackedElementFieldNumericType.Float32)
+            for i, name in enumerate(names)]
 
 
 class PublishError(ValueError):
     """The WebSocket server cannot start (port in use, bad host) or the MCAP output cannot be written."""
 
 
-def point_cloud(points: np.ndarray, frame_id: str, stamp_s: float) -> PointCloud:
+def point_cloud(points: np.ndarray, frame_id: str, stamp_s: float, *, confidence: bool = False) -> PointCloud:
     """A ``foxglove.PointCloud`` of ``points`` ``(N, >=4)`` (x, y, z m, intensity; later columns ignored) stamped
-    ``stamp_s`` (s since the epoch)."""
-    data = np.ascontiguousarray(points[:, :4], dtype=np.float32)
+    ``stamp_s`` (s since the epoch); with ``confidence`` (an up-sampled cloud) its last column as a fifth field
+    ``confidence``."""
+    names = ("x", "y", "z", "intensity") + ("confidence",) * confidence
+    base = points[:, :-1] if confidence else points
+    data = np.zeros((len(points), len(names)), np.float32)
+    data[:, :min(4, base.shape[1])] = base[:, :4]
+    if confidence:
+        data[:, 4] = points[:, -1]
     sec = int(np.floor(stamp_s))
     nsec = min(int(round((stamp_s - sec) * 1e9)), 999_999_999)
     return PointCloud(timestamp=Timestamp(sec, nsec), frame_id=frame_id,
                       pose=Pose(position=Vector3(x=0.0, y=0.0, z=0.0),
                                 orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
-                      point_stride=16, fields=_FIELDS, data=data.tobytes())
+                      point_stride=4 * len(names), fields=_fields(names), data=data.tobytes())
 
 
 class _Subscriptions:
@@ -100,8 +108,9 @@ class Publisher:
             return self._subscriptions.count[topic]
 
     def publish(self, dense: np.ndarray, sparse: np.ndarray, frame_id: str, stamp_s: float) -> None:
-        """Log one rotation: ``dense`` ``(M, >=4)`` and, when enabled, ``sparse`` ``(N, >=4)`` points."""
-        self.dense.log(point_cloud(dense, frame_id, stamp_s))
+        """Log one rotation: ``dense`` ``(M, >=5)`` up-sampled points (the last column their confidence) and, when
+        enabled, ``sparse`` ``(N, >=4)`` points."""
+        self.dense.log(point_cloud(dense, frame_id, stamp_s, confidence=True))
         if self.sparse is not None:
             self.sparse.log(point_cloud(sparse, frame_id, stamp_s))
 

@@ -293,20 +293,27 @@ def _cloud_from_pointcloud2(msg, where: str, timestamp_ns: int, index: int) -> B
                     POINTCLOUD2, None, getattr(msg.header, "seq", index))
 
 
-def points_to_pointcloud2(store, points: np.ndarray, stamp_ns: int, frame_id: str, seq: int = 0):
+def points_to_pointcloud2(store, points: np.ndarray, stamp_ns: int, frame_id: str, seq: int = 0, *,
+                          confidence: bool = False):
     """A ``sensor_msgs/msg/PointCloud2`` of ``store``'s flavour (ROS 1 headers get ``seq``): fields x, y, z,
-    intensity float32 from ``points (M, >=3)`` (intensity 0 when absent), height 1, little-endian, dense."""
+    intensity float32 from ``points (M, >=3)`` (intensity 0 when absent), height 1, little-endian, dense; with
+    ``confidence`` (an up-sampled cloud) the last column of ``points`` as a fifth float32 field ``confidence``."""
     types = store.types
-    pts = np.zeros((len(points), 4), dtype="<f4")
-    pts[:, : min(4, points.shape[1])] = points[:, :4]
+    names = ("x", "y", "z", "intensity") + ("confidence",) * confidence
+    base = points[:, :-1] if confidence else points
+    pts = np.zeros((len(points), len(names)), dtype="<f4")
+    pts[:, : min(4, base.shape[1])] = base[:, :4]
+    if confidence:
+        pts[:, 4] = points[:, -1]
     field = types["sensor_msgs/msg/PointField"]
-    fields = [field(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate(("x", "y", "z", "intensity"))]
+    fields = [field(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate(names)]
     stamp = types["builtin_interfaces/msg/Time"](sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
     header_type = types["std_msgs/msg/Header"]
     extra = {"seq": seq} if "seq" in header_type.__dataclass_fields__ else {}
     header = header_type(stamp=stamp, frame_id=frame_id, **extra)
+    step = 4 * len(names)
     return types[POINTCLOUD2](header=header, height=1, width=len(pts), fields=fields, is_bigendian=False,
-                              point_step=16, row_step=16 * len(pts), data=pts.view(np.uint8).reshape(-1),
+                              point_step=step, row_step=step * len(pts), data=pts.view(np.uint8).reshape(-1),
                               is_dense=True)
 
 
@@ -625,7 +632,8 @@ def _copy(src: Path, reader: AnyReader, out, topic: str, out_topic: str,
             cloud = pending
             while cloud is not None and (before is None or cloud.timestamp_ns < before):
                 dense = np.asarray(upsample_fn(cloud), dtype=np.float32)
-                msg = points_to_pointcloud2(out.store, dense, cloud.stamp_ns, cloud.frame_id, cloud.seq)
+                msg = points_to_pointcloud2(out.store, dense, cloud.stamp_ns, cloud.frame_id, cloud.seq,
+                                            confidence=True)
                 out.write(cloud_conn, cloud.timestamp_ns, out.serialize(msg))
                 report.clouds, report.points_in, report.points_out = (report.clouds + 1,
                                                                        report.points_in + len(cloud.points),

@@ -1,0 +1,132 @@
+"""Downstream benchmark: what a robot's own odometry makes of the up-sampled clouds.
+
+For each drive (consecutive scans plus reference poses) every input variant is fed to KISS-ICP
+(:func:`flashsr.odometry.kiss_icp_poses`: deskew off, voxel 1.0 m, range 2-100 m) and its trajectory scored
+against the reference: ATE RMSE (m, after rigid alignment) and RPE (m / frame) (:mod:`flashsr.odometry`).
+Variants: the high-res scan, the low-res input (rows ``0::4``), and each model (interpolations, shipped models)
+under each output policy (``keep``: ``all`` or a confidence threshold; the default policy is ``confident``).
+
+KISS-ICP keeps the first point of each voxel, so the order of the points alone moves RPE by about 10 %. Each
+variant is therefore run ``--orders`` times, the measured points and the predicted points each shuffled with
+a seeded permutation (measured points stay first, as flashsr writes them), and the mean and std over the runs
+are reported. A second client, where ``--map`` is given, builds the map of each variant's clouds with the
+reference poses (0.2 m voxels) and reports its Chamfer distance (m²) to the high-res scans' map.
+
+Drives:
+- ``sim:SEED[:FRAMES]``: a simulated drive of the model's sensor (``flashsr simulate``, KITTI-format poses);
+- ``kitti-real``: the 5 consecutive real KITTI frames of ``shared/data/real`` (no poses ship with them: the
+  reference is KISS-ICP on the 64-beam scans);
+- a folder in KITTI odometry layout (``velodyne/*.bin`` and ``poses.txt``, or ``sequences/NN/...``).
+
+    .venv/bin/python benchmarks/bench_downstream.py --drives kitti-real sim:7 sim:11 \\
+        --models bilinear_skip tulip_tiny --keep all 0.5 0.7 confident --orders 5
+"""
+from __future__ import annotations
+
+import argparse
+import platform
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from flashsr.data import real_data_root
+from flashsr.infer import KEEP_CONFIDENT, Upsampler, keep_rows
+from flashsr.io import read_scan
+from flashsr.odometry import ate_rmse, kiss_icp_poses, map_chamfer, read_kitti_poses, rpe, world_map
+
+
+def load_drive(spec: str, sensor: str, workdir: Path) -> tuple[str, list[np.ndarray], np.ndarray | None]:
+    """``(name, scans (F, (N_i, 4)), reference poses (F, 4, 4) or None)`` of a drive spec (module docstring)."""
+    if spec == "kitti-real":
+        files = sorted((real_data_root() / "kitti-hdl64").glob("kitti_raw_seqA_*.bin"))
+        return spec, [read_scan(f) for f in files], None
+    if spec.startswith("sim:"):
+        seed, frames = (spec.split(":")[1:] + ["100"])[:2]
+        out = workdir / f"sim{seed}"
+        subprocess.run([sys.executable, "-m", "flashsr.cli", "simulate", "--sensor", sensor, "--frames", frames,
+                        "--seed", seed, "--out", str(out), "--no-labels"], check=True, stdout=subprocess.DEVNULL)
+        spec = str(out)
+    root = Path(spec)
+    seq = root if (root / "velodyne").is_dir() else next(iter(sorted((root / "sequences").iterdir())))
+    files = sorted((seq / "velodyne").glob("*.bin"))
+    return spec, [read_scan(f) for f in files], read_kitti_poses(seq / "poses.txt")[:len(files)]
+
+
+def shuffled(cloud: np.ndarray, n_measured: int, rng: np.random.Generator) -> np.ndarray:
+    """``cloud`` with its first ``n_measured`` points and the rest each permuted (measured points stay first)."""
+    order = np.concatenate([rng.permutation(n_measured), n_measured + rng.permutation(len(cloud) - n_measured)])
+    return cloud[order]
+
+
+def score(clouds: list[np.ndarray], measured: list[int], ref: np.ndarray | None, orders: int,
+          hi_map: np.ndarray | None) -> dict:
+    """Mean/std of ATE and RPE over ``orders`` point orders, points per frame, map Chamfer (module docstring)."""
+    ate, rel = [], []
+    for k in range(orders):
+        rng = np.random.default_rng(k)
+        est = kiss_icp_poses([shuffled(c, m, rng) if k else c for c, m in zip(clouds, measured)])
+        ref_k = est if ref is None else ref
+        ate.append(ate_rmse(est, ref_k))
+        rel.append(rpe(est, ref_k))
+    row = {"points": float(np.mean([len(c) for c in clouds])), "ate": np.mean(ate), "ate_std": np.std(ate),
+           "rpe": np.mean(rel), "rpe_std": np.std(rel)}
+    if hi_map is not None and ref is not None:
+        row["map_cd"] = map_chamfer(world_map(clouds, ref), hi_map)
+    return row
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--drives", nargs="+", default=["kitti-real", "sim:7", "sim:11"])
+    p.add_argument("--models", nargs="+", default=["bilinear_skip", "tulip_tiny"])
+    p.add_argument("--keep", nargs="+", default=["all", "confident"], help="output policies to compare")
+    p.add_argument("--sensor", default="hdl64e-kitti", help="sensor of the simulated drives")
+    p.add_argument("--orders", type=int, default=5, help="point orders per variant (mean and std reported)")
+    p.add_argument("--map", action="store_true", help="also the map Chamfer distance (drives with poses)")
+    args = p.parse_args()
+    print(f"# {' '.join(shlex.quote(a) for a in sys.argv)}\n# CPU: {platform.processor() or platform.machine()}, "
+          f"{_cpu_name()}; KEEP_CONFIDENT = {KEEP_CONFIDENT}")
+    ups = {m: Upsampler.load(m) for m in args.models}
+    with tempfile.TemporaryDirectory() as tmp:
+        for spec in args.drives:
+            name, scans, ref = load_drive(spec, args.sensor, Path(tmp))
+            ref_est = ref if ref is not None else kiss_icp_poses(scans)
+            hi_map = world_map(scans, ref) if args.map and ref is not None else None
+            print(f"\n## {name}: {len(scans)} frames, reference: {'poses file' if ref is not None else 'KISS-ICP on the high-res scans'}")
+            print("| input | points / frame | ATE RMSE m | RPE m / frame |" + (" map CD m² |" if hi_map is not None else ""))
+            print("|---|---|---|---|" + ("---|" if hi_map is not None else ""))
+
+            def report(label: str, clouds: list[np.ndarray], measured: list[int]) -> None:
+                t = time.perf_counter()
+                r = score(clouds, measured, ref_est, args.orders, hi_map)
+                cd = f" {r['map_cd']:.4f} |" if "map_cd" in r else ""
+                print(f"| {label} | {r['points']:,.0f} | {r['ate']:.4f} ± {r['ate_std']:.4f} | "
+                      f"{r['rpe']:.4f} ± {r['rpe_std']:.4f} |{cd}", flush=True)
+                tqdm.write(f"  ({label}: {time.perf_counter() - t:.0f} s)", file=sys.stderr)
+
+            sensor = next(iter(ups.values())).sensor
+            report("high-res scan", scans, [len(s) for s in scans])
+            low = [keep_rows(s, sensor, 4) for s in scans]
+            report("low-res input (rows 0::4)", low, [len(s) for s in low])
+            for model, up in ups.items():
+                for keep in args.keep:
+                    dense = [up.upsample(s, drop_beams=4, keep=keep) for s in scans]
+                    label = f"`{model}` keep={keep}" + (f" ({KEEP_CONFIDENT})" if keep == "confident" else "")
+                    report(label, dense, [len(s) for s in low])
+
+
+def _cpu_name() -> str:
+    try:
+        return next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return "unknown CPU"
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,125 @@
+"""Downstream clients of the up-sampled clouds: LiDAR odometry (KISS-ICP) and the map built from the clouds.
+
+Trajectory errors follow the usual KITTI / evo conventions:
+
+- **ATE RMSE** (m): the estimated positions are aligned to the reference ones by the rigid transform (rotation +
+  translation, no scale; Umeyama 1991) that minimises the squared error, then the RMSE of the position errors.
+- **RPE** (m / frame): for each pair of consecutive frames, the norm of the translation of
+  ``inv(ref_i^-1 ref_{i+1}) (est_i^-1 est_{i+1})``; the RMSE over the pairs. Independent of any alignment.
+
+Poses are ``(N, 4, 4)`` float64 sensor-to-world transforms; KITTI pose files hold one 3x4 row-major matrix per
+line (:func:`read_kitti_poses`). :func:`kiss_icp_poses` needs the optional ``kiss-icp`` package (the
+``downstream`` extra).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from flashsr.errors import UsageError
+
+
+class PosesError(UsageError, ValueError):
+    """A KITTI pose file that cannot be read (the message names the file and the problem)."""
+
+
+def read_kitti_poses(path: "str | Path") -> np.ndarray:
+    """A KITTI pose file (one line of 12 numbers, a row-major 3x4 matrix, per frame) -> ``(N, 4, 4)`` float64."""
+    path = Path(path)
+    try:
+        rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
+        values = np.array(rows, dtype=np.float64)
+    except (OSError, ValueError) as e:
+        raise PosesError(f"{path}: not a KITTI pose file ({str(e).splitlines()[0]})") from None
+    if values.ndim != 2 or values.shape[1] != 12 or not len(values):
+        raise PosesError(f"{path}: not a KITTI pose file (need lines of 12 numbers, got shape {values.shape})")
+    if not np.isfinite(values).all():
+        raise PosesError(f"{path}: pose file holds NaN or Inf")
+    poses = np.tile(np.eye(4), (len(values), 1, 1))
+    poses[:, :3, :] = values.reshape(-1, 3, 4)
+    return poses
+
+
+def kitti_poses_text(poses: np.ndarray) -> str:
+    """``(N, 4, 4)`` poses -> the text of a KITTI pose file (relative to nothing: written as given)."""
+    return "".join(" ".join(f"{v:.9e}" for v in p[:3].ravel()) + "\n" for p in np.asarray(poses))
+
+
+def align_rigid(est_xyz: np.ndarray, ref_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation ``R (3, 3)`` and translation ``t (3,)`` minimising ``sum |R est + t - ref|^2`` over ``(N, 3)``
+    positions (Umeyama, no scale)."""
+    mu_e, mu_r = est_xyz.mean(0), ref_xyz.mean(0)
+    cov = (ref_xyz - mu_r).T @ (est_xyz - mu_e)
+    u, _, vt = np.linalg.svd(cov)
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
+    rot = u @ d @ vt
+    return rot, mu_r - rot @ mu_e
+
+
+def ate_rmse(est: np.ndarray, ref: np.ndarray) -> float:
+    """Absolute trajectory error (m) of ``(N, 4, 4)`` poses after rigid alignment (module docstring)."""
+    e, r = _check_pair(est, ref)
+    rot, t = align_rigid(e[:, :3, 3], r[:, :3, 3])
+    err = e[:, :3, 3] @ rot.T + t - r[:, :3, 3]
+    return float(np.sqrt((err ** 2).sum(1).mean()))
+
+
+def rpe(est: np.ndarray, ref: np.ndarray) -> float:
+    """Relative pose error (m / frame), translation part, RMSE over consecutive pairs (module docstring)."""
+    e, r = _check_pair(est, ref)
+    if len(e) < 2:
+        raise ValueError("RPE needs at least 2 poses")
+    d_est = np.linalg.inv(e[:-1]) @ e[1:]
+    d_ref = np.linalg.inv(r[:-1]) @ r[1:]
+    err = np.linalg.inv(d_ref) @ d_est
+    return float(np.sqrt((err[:, :3, 3] ** 2).sum(1).mean()))
+
+
+def _check_pair(est: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    e, r = np.asarray(est, np.float64), np.asarray(ref, np.float64)
+    if e.shape != r.shape or e.shape[1:] != (4, 4):
+        raise ValueError(f"need two (N, 4, 4) trajectories of one length, got {e.shape} and {r.shape}")
+    return e, r
+
+
+def kiss_icp_poses(frames: Iterable[np.ndarray], *, voxel_size: float = 1.0, min_range: float = 2.0,
+                   max_range: float = 100.0, deskew: bool = False) -> np.ndarray:
+    """Run KISS-ICP (``kiss-icp`` from PyPI) over consecutive scans ``(N_i, >=3)`` metres -> ``(F, 4, 4)``
+    sensor poses in the first frame's frame. Only x, y, z are used; the defaults are the downstream benchmark's
+    (deskew off: the scans carry no per-point time)."""
+    try:
+        from kiss_icp.config import KISSConfig
+        from kiss_icp.kiss_icp import KissICP
+    except ImportError:
+        raise UsageError("KISS-ICP is not installed: pip install 'flashsr[downstream]' (or kiss-icp)") from None
+    config = KISSConfig()
+    config.data.deskew, config.data.min_range, config.data.max_range = deskew, min_range, max_range
+    config.mapping.voxel_size = voxel_size
+    odometry = KissICP(config=config)
+    poses = []
+    for points in frames:
+        xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
+        odometry.register_frame(xyz, np.zeros(len(xyz)))
+        poses.append(odometry.last_pose.copy())
+    return np.stack(poses)
+
+
+def world_map(frames: Sequence[np.ndarray], poses: np.ndarray, voxel_size: float = 0.2) -> np.ndarray:
+    """The map of ``frames`` ``(N_i, >=3)`` placed by ``poses`` ``(F, 4, 4)``: ``(M, 3)`` float64 world points,
+    one per occupied ``voxel_size`` voxel (the first point that falls in it)."""
+    world = np.concatenate([np.asarray(f)[:, :3] @ p[:3, :3].T + p[:3, 3] for f, p in zip(frames, poses)])
+    keys = np.floor(world / voxel_size).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return world[np.sort(first)]
+
+
+def map_chamfer(map_a: np.ndarray, map_b: np.ndarray) -> float:
+    """Symmetric Chamfer distance (m², the metrics module's convention: mean squared nearest-neighbour distance
+    each way, summed) of two ``(M, 3)`` maps."""
+    from scipy.spatial import cKDTree
+
+    d_ab = cKDTree(map_b).query(map_a, workers=-1)[0]
+    d_ba = cKDTree(map_a).query(map_b, workers=-1)[0]
+    return float((d_ab ** 2).mean() + (d_ba ** 2).mean())

@@ -1,0 +1,159 @@
+"""Confidence of predicted points, the output policy (keep, field of view, range) and API/CLI parity."""
+import numpy as np
+import pytest
+import torch
+
+from flashsr.cli import main
+from flashsr.confidence import (BEYOND, DEFAULT_TABLE, JUMP_EDGES, MEASURED, OPEN, ConfidenceTable, bracket_kind,
+                                calibrate, confidence_image)
+from flashsr.infer import Upsampler, keep_rows
+from flashsr.io import ScanFileError, read_scan
+from flashsr.models import create_model
+from flashsr.projection import project, unproject
+from flashsr.sensors import get_sensor
+
+SENSOR = get_sensor("kitti-tulip")
+
+
+def _slow_kind(low: np.ndarray, factor: int, offset: int) -> np.ndarray:
+    """:func:`bracket_kind` pixel by pixel, the obvious way."""
+    h, w = low.shape
+    out = np.zeros((h * factor, w), np.int8)
+    for row in range(h * factor):
+        for col in range(w):
+            k, r = divmod(row - offset, factor)
+            if r == 0 and 0 <= k < h:
+                out[row, col] = MEASURED
+            elif row < offset or k >= h - 1:
+                out[row, col] = BEYOND
+            else:
+                a, b = low[k, col], low[k + 1, col]
+                if a <= 0 or b <= 0:
+                    out[row, col] = OPEN
+                else:
+                    jump = abs(a - b) / min(a, b)
+                    out[row, col] = sum(jump >= e for e in JUMP_EDGES[1:])
+    return out
+
+
+@pytest.mark.parametrize("factor,offset", [(4, 0), (4, 2), (2, 1), (3, 0)])
+def test_bracket_kind_matches_the_slow_reference(factor, offset):
+    rng = np.random.default_rng(factor * 10 + offset)
+    low = rng.choice([0.0, 5.0, 5.2, 6.0, 9.0, 20.0, 50.0], size=(5, 7)).astype(np.float32)
+    assert np.array_equal(bracket_kind(low, factor, offset), _slow_kind(low, factor, offset))
+
+
+def test_confidence_image_is_one_on_measured_rows_and_the_table_elsewhere():
+    low = np.array([[10.0, 10.0, 0.0], [10.2, 30.0, 10.0]], np.float32)
+    table = ConfidenceTable(jump=(0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3), open=0.2, beyond=0.1)
+    conf = confidence_image(low, 4, 0, table)
+    assert conf.shape == (8, 3) and (conf[0::4] == 1).all()
+    assert np.allclose(conf[1:4, 0], 0.9) and np.allclose(conf[1:4, 1], 0.3)  # jump 0.02 and 2.0
+    assert np.allclose(conf[1:4, 2], 0.2) and np.allclose(conf[5:], 0.1)  # open bracket, beyond the last row
+
+
+def test_calibrate_counts_right_points_per_kind():
+    low = np.array([[10.0, 10.0], [10.2, 30.0]], np.float32)
+    pred = np.zeros((8, 2), np.float32)
+    pred[1:4] = [[10.1, 20.0]] * 3  # smooth column right, edge column wrong
+    truth = pred.copy()
+    truth[1:4, 1] = 30.0
+    table, counts = calibrate([(low, pred, truth)], 4, min_count=1)
+    assert table.jump[0] == 1.0 and table.jump[-1] == 0.0 and counts["jump>=0.0"] == 3 == counts["jump>=1.0"]
+
+
+def test_default_table_is_calibrated_on_the_real_kitti_scans_within_a_tolerance(real_data):
+    """The simulated calibration predicts the share of right points on real scans: per kind with enough points,
+    the table's value is within 0.15 of the share measured on the 7 real KITTI scans."""
+    up = Upsampler.load("bilinear_skip")
+    hits, seen = np.zeros(len(JUMP_EDGES) + 2), np.zeros(len(JUMP_EDGES) + 2)
+    for path in sorted((real_data / "kitti-hdl64").glob("*.bin")):
+        points = read_scan(path)
+        low = project(keep_rows(points, SENSOR, 4), SENSOR.low_res(4)).range
+        truth = project(points, SENSOR).range
+        pred = up.predict(low, keep="all").range[0]
+        kind = bracket_kind(low, 4)
+        predicted = (pred > 0) & (kind != MEASURED)
+        right = predicted & (truth > 0) & (np.abs(pred - truth) < DEFAULT_TABLE.tolerance_m)
+        seen += np.bincount(kind[predicted], minlength=len(seen))
+        hits += np.bincount(kind[right], minlength=len(seen))
+    values = np.array([*DEFAULT_TABLE.jump, DEFAULT_TABLE.open, DEFAULT_TABLE.beyond])
+    enough = seen > 2000
+    assert enough.sum() >= 6
+    assert np.abs(values[enough] - hits[enough] / seen[enough]).max() < 0.15
+
+
+def test_keep_all_is_the_unfiltered_prediction_and_the_default_a_subset(kitti_scan):
+    """``keep="all"`` emits every prediction in 2-80 m (the output before the policy existed: the merge of the
+    unfiltered image), the default policy a subset with confidence >= the threshold and no row outside the
+    measured ones."""
+    up = Upsampler.load("tulip_tiny")
+    low_points = keep_rows(kitti_scan, SENSOR, 4)
+    low = project(low_points, SENSOR.low_res(4)).range
+    raw = up.predict_raw(torch.from_numpy(low[None]))[0][0].numpy()
+    image = np.where((raw >= 2) & (raw <= 80), raw, 0)
+    image[0::4] = 0
+    new = unproject(image, SENSOR)
+    out_all = up.upsample(kitti_scan, drop_beams=4, keep="all")
+    assert np.array_equal(out_all[:len(low_points), :4], low_points)
+    assert np.array_equal(out_all[len(low_points):, :3], new)  # bit for bit: the output before the policy
+    out = up.upsample(kitti_scan, drop_beams=4)
+    predicted = out[len(low_points):]
+    assert len(predicted) < len(new) and (predicted[:, -1] >= 0.8).all()
+    elev = np.degrees(np.arctan2(predicted[:, 2], np.hypot(predicted[:, 0], predicted[:, 1])))
+    top = SENSOR.low_res(4).row_elevations_deg().max()
+    assert elev.max() <= top + 1e-3 < np.degrees(np.arctan2(new[:, 2], np.hypot(new[:, 0], new[:, 1]))).max()
+
+
+def test_range_option_bounds_the_predicted_points(kitti_scan):
+    up = Upsampler.load("bilinear_skip")
+    up.valid_range = (5.0, 30.0)
+    out = up.upsample(kitti_scan, drop_beams=4, keep="all")
+    n = len(keep_rows(kitti_scan, SENSOR, 4))
+    dist = np.linalg.norm(out[n:, :3], axis=1)
+    assert len(dist) and dist.min() >= 5.0 - 1e-3 and dist.max() <= 30.0 + 1e-3
+    with pytest.raises(ValueError, match="0 <= MIN < MAX"):
+        Upsampler(create_model("bilinear"), valid_range=(10.0, 5.0))
+
+
+def test_api_refuses_what_the_cli_refuses(real_data, kitti_scan, tmp_path, capsys):
+    """A high-res scan without drop_beams and a scan of another sensor: refused by Upsampler.upsample exactly as
+    by flashsr upsample (which skips the file with the same reason)."""
+    up = Upsampler.load("tulip_tiny")
+    with pytest.raises(ScanFileError, match="full-resolution"):
+        up.upsample(kitti_scan)
+    vlp = read_scan(real_data / "velodyne-vlp16" / "vlp16_example_frame0.bin", columns=5)
+    with pytest.raises(ScanFileError, match="outside the vertical field of view"):
+        up.upsample(vlp[:, :4])
+    for path, why in ((real_data / "kitti-hdl64" / "kitti_raw_seqA_0000000000.bin", "full-resolution"),):
+        assert main(["upsample", str(path), "-o", str(tmp_path / "o"), "--model", "tulip_tiny"]) == 1
+        assert why in capsys.readouterr().out
+
+
+def test_keep_and_range_options_are_checked(kitti_scan, tmp_path, capsys):
+    src = tmp_path / "scan.bin"
+    keep_rows(kitti_scan, SENSOR, 4).tofile(src)
+    for bad in (["--keep", "some"], ["--keep", "1.5"], ["--range", "9", "3"]):
+        assert main(["upsample", str(src), "-o", str(tmp_path / "o"), "--model", "bilinear_skip", *bad]) == 2
+        assert capsys.readouterr().err.startswith("error: --")
+    assert main(["upsample", str(src), "-o", str(tmp_path / "o"), "--model", "bilinear_skip", "--format", "ply",
+                 "--keep", "0.5", "--range", "3", "40"]) == 0
+    out = read_scan(tmp_path / "o" / "scan.ply")
+    assert out.shape[1] == 5 and (out[:, 4] >= 0.5).all()  # x, y, z, intensity, confidence
+
+
+@pytest.mark.parametrize("fmt", ["npy", "pcd", "ply", "las"])
+def test_every_scan_format_carries_the_confidence(kitti_scan, tmp_path, fmt):
+    src = tmp_path / "scan.bin"
+    low = keep_rows(kitti_scan, SENSOR, 4)
+    low.tofile(src)
+    assert main(["upsample", str(src), "-o", str(tmp_path / "o"), "--model", "bilinear_skip", "--format", fmt]) == 0
+    out = tmp_path / "o" / f"scan.{fmt}"
+    expected = Upsampler.load("bilinear_skip").upsample(low)
+    if fmt == "las":
+        import laspy
+
+        got = np.asarray(laspy.read(out)["confidence"])
+    else:
+        got = read_scan(out)[:, -1]
+    assert np.array_equal(got, expected[:, -1]) and (got[:len(low)] == 1).all() and (got[len(low):] < 1).any()
