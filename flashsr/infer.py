@@ -15,8 +15,10 @@ Decisions:
 - **Output policy** ``keep``: ``"confident"`` (default) emits the predicted points with confidence >= 
   :data:`KEEP_CONFIDENT`, the threshold chosen by the downstream odometry benchmark
   (``benchmarks/bench_downstream.py``, ``benchmarks/README.md`` "Downstream"); a number sets another threshold;
-  ``"all"`` emits every prediction. Except with ``"all"``, predicted rows outside the input's measured rows (past
-  the sensor's measured vertical field of view) are never emitted. Evaluation scores the raw prediction.
+  ``"all"`` emits every prediction. Except with ``"all"``, a predicted point needs two measured neighbours: rows
+  outside the input's measured rows (past the sensor's measured vertical field of view) and pixels next to an
+  empty measured pixel (an open bracket) are never emitted (measured: ``tulip_tiny``'s open-bracket points, 79 %
+  of them within 0.5 m, doubled KISS-ICP's RPE on the real KITTI frames). Evaluation scores the raw prediction.
 - Predicted points carry the input's extra columns (intensity, ...) as 0; with ``with_std`` one more column holds
   the MC-dropout std in metres (0 for measured points), before the confidence.
 - ``drop_beams=K`` simulates a low-res sensor from a high-res scan: only points whose high-res row
@@ -42,7 +44,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from flashsr.confidence import BEYOND, DEFAULT_TABLE, ConfidenceTable, bracket_kind
+from flashsr.confidence import BEYOND, DEFAULT_TABLE, OPEN, ConfidenceTable, bracket_kind
 from flashsr.errors import UsageError
 from flashsr.models import create_model, is_learned, list_models
 from flashsr.models.interpolate import BASELINES
@@ -406,7 +408,7 @@ class Upsampler:
         confidence = self.confidence.lookup(kind)
         threshold = keep_threshold(self.keep if keep is None else keep)
         if threshold is not None:
-            pred[(confidence < threshold) | (kind == BEYOND)] = 0.0
+            pred[(confidence < threshold) | (kind == BEYOND) | (kind == OPEN)] = 0.0
         pred[:, self.offset::self.factor] = low_m
         confidence[pred <= 0] = 0.0
         if std is not None:

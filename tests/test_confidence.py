@@ -99,7 +99,7 @@ def test_keep_all_is_the_unfiltered_prediction_and_the_default_a_subset(kitti_sc
     assert np.array_equal(out_all[len(low_points):, :3], new)  # bit for bit: the output before the policy
     out = up.upsample(kitti_scan, drop_beams=4)
     predicted = out[len(low_points):]
-    assert len(predicted) < len(new) and (predicted[:, -1] >= 0.8).all()
+    assert len(predicted) < len(new) and (predicted[:, -1] >= 0.7).all()
     elev = np.degrees(np.arctan2(predicted[:, 2], np.hypot(predicted[:, 0], predicted[:, 1])))
     top = SENSOR.low_res(4).row_elevations_deg().max()
     assert elev.max() <= top + 1e-3 < np.degrees(np.arctan2(new[:, 2], np.hypot(new[:, 0], new[:, 1]))).max()

@@ -164,9 +164,11 @@ def test_realtime_replay_publishes_every_rotation(hdl32, upsampler, tmp_path):
     first = np.frombuffer(sparse[0].data, np.float32).reshape(-1, 4)
     assert np.array_equal(first, reference[0].points[:, :4])  # the points as decoded from the file
     cloud = dense[0]
-    assert cloud.frame_id == reference[0].sensor.name and cloud.point_stride == 16
+    assert cloud.frame_id == reference[0].sensor.name and cloud.point_stride == 20
     assert [(f.name, f.offset, f.type) for f in cloud.fields] == [(c, 4 * i, 7) for i, c in enumerate("xyz")] + [
-        ("intensity", 12, 7)]  # 7: FLOAT32
+        ("intensity", 12, 7), ("confidence", 16, 7)]  # 7: FLOAT32
+    confidence = np.frombuffer(cloud.data, np.float32).reshape(-1, 5)[:, 4]
+    assert (confidence[:len(reference[0].points)] == 1).all() and (confidence > 0).all()
     stamps = [m.timestamp.seconds + m.timestamp.nanos * 1e-9 for m in dense]
     assert np.all(np.diff(stamps) > 0) and stamps[-1] - stamps[0] > 0.2  # receipt times: 4 periods at 10 Hz
     assert abs(stamps[0] - time.time()) < 60

@@ -55,7 +55,11 @@ def test_real_bag_copied_intact_plus_upsampled_topic(bags: Path, tmp_path: Path,
     src, dst = bags / name, tmp_path / f"out_{name}"
     clouds = list(rb.iter_clouds(src))  # the only supported topic is found without topic=
     assert len(clouds) == count and all(len(c.points) > 1000 for c in clouds)
-    report = rb.write_upsampled_bag(src, dst, topic, lambda c: c.points[::3])
+    def fake_upsample(c):  # every 3rd point, with a confidence column as Upsampler.upsample gives
+        pts = c.points[::3]
+        return np.concatenate([pts, np.linspace(0, 1, len(pts), dtype=np.float32)[:, None]], 1)
+
+    report = rb.write_upsampled_bag(src, dst, topic, fake_upsample)
     assert (report.clouds, report.out_topic, report.messages) == (count, out_topic, len(_messages(src)))
     assert rb.bag_format(dst) == rb.bag_format(src)
     out = _messages(dst)
@@ -68,6 +72,9 @@ def test_real_bag_copied_intact_plus_upsampled_topic(bags: Path, tmp_path: Path,
         assert (rb._stamp_ns(msg.header), msg.header.frame_id) == (cloud.stamp_ns, cloud.frame_id)
         back = rb._cloud_from_pointcloud2(msg, "out", 0, 0).points
         np.testing.assert_array_equal(back, cloud.points[::3])
+        confidence = rb.pointcloud2_fields(msg)["confidence"] if "confidence" in rb.pointcloud2_fields(msg) else \
+            np.frombuffer(bytes(msg.data), "<f4").reshape(-1, 5)[:, 4]
+        np.testing.assert_array_equal(confidence, np.linspace(0, 1, len(back), dtype=np.float32))
 
 
 @pytest.mark.real

@@ -1,0 +1,55 @@
+"""Trajectory errors and the KISS-ICP client of the downstream benchmark (flashsr.odometry)."""
+import numpy as np
+import pytest
+
+from flashsr.odometry import (PosesError, align_rigid, ate_rmse, kiss_icp_poses, kitti_poses_text, map_chamfer,
+                              read_kitti_poses, rpe, world_map)
+
+
+def _poses(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    out = np.tile(np.eye(4), (n, 1, 1))
+    yaw = np.cumsum(rng.normal(0, 0.05, n))
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
+    out[:, :3, 3] = np.cumsum(rng.normal([1, 0, 0], 0.1, (n, 3)), axis=0)
+    return out
+
+
+def test_ate_is_invariant_to_a_rigid_motion_and_rpe_matches_the_slow_formula():
+    ref = _poses(30, 0)
+    rot = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    moved = ref.copy()
+    moved[:, :3, :3] = rot @ ref[:, :3, :3]
+    moved[:, :3, 3] = ref[:, :3, 3] @ rot.T + [5, -2, 1]
+    assert ate_rmse(moved, ref) < 1e-9 and rpe(moved, ref) < 1e-9
+    noisy = ref.copy()
+    noisy[:, :3, 3] += np.random.default_rng(1).normal(0, 0.05, (30, 3))
+    slow = [np.linalg.norm((np.linalg.inv(np.linalg.inv(ref[i]) @ ref[i + 1])
+                            @ (np.linalg.inv(noisy[i]) @ noisy[i + 1]))[:3, 3]) for i in range(29)]
+    assert rpe(noisy, ref) == pytest.approx(np.sqrt(np.mean(np.square(slow))))
+    r, t = align_rigid(noisy[:, :3, 3], ref[:, :3, 3])
+    assert ate_rmse(noisy, ref) == pytest.approx(np.sqrt(np.mean(np.sum((noisy[:, :3, 3] @ r.T + t
+                                                                          - ref[:, :3, 3]) ** 2, 1))))
+    assert 0.0 < ate_rmse(noisy, ref) < 0.1
+
+
+def test_kitti_pose_files_round_trip_and_bad_ones_name_the_file(tmp_path):
+    ref = _poses(5, 2)
+    (tmp_path / "poses.txt").write_text(kitti_poses_text(ref))
+    assert np.allclose(read_kitti_poses(tmp_path / "poses.txt"), ref)
+    (tmp_path / "bad.txt").write_text("1 2 3\n")
+    with pytest.raises(PosesError, match="bad.txt"):
+        read_kitti_poses(tmp_path / "bad.txt")
+
+
+def test_kiss_icp_follows_a_real_drive_and_the_map_of_a_cloud_is_itself(real_data):
+    pytest.importorskip("kiss_icp", reason="kiss-icp (the downstream extra) is not installed")
+    from flashsr.io import read_scan
+
+    frames = [read_scan(p) for p in sorted((real_data / "kitti-hdl64").glob("kitti_raw_seqA_*.bin"))[:3]]
+    poses = kiss_icp_poses(frames)
+    assert poses.shape == (3, 4, 4) and np.allclose(poses[0], np.eye(4))
+    step = np.linalg.norm(poses[2, :3, 3] - poses[1, :3, 3])
+    assert 0.01 < step < 3.0  # this drive moves 0.07 m per frame (10 Hz)
+    m = world_map(frames[:1], poses[:1])
+    assert map_chamfer(m, m) == 0.0
