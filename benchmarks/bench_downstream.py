@@ -16,7 +16,16 @@ Drives:
 - ``sim:SEED[:FRAMES]``: a simulated drive of the model's sensor (``flashsr simulate``, KITTI-format poses);
 - ``kitti-real``: the 5 consecutive real KITTI frames of ``shared/data/real`` (no poses ship with them: the
   reference is KISS-ICP on the 64-beam scans);
+- ``capture:FILE.pcap:POSES.txt``: the complete rotations of a Velodyne/Ouster capture with a KITTI-format
+  poses file (the OS1-128 capture of ``shared/data/real/pcap`` ships one: ``os1-128-real``);
 - a folder in KITTI odometry layout (``velodyne/*.bin`` and ``poses.txt``, or ``sequences/NN/...``).
+
+The first model's sensor is the high-res sensor of the run (baselines are put on it; simulated drives are of
+the sensor its training scans were simulated with, the HDL-64E for the ``kitti-*`` projections); per-sensor
+models run one at a time:
+
+    .venv/bin/python benchmarks/bench_downstream.py --models tulip_tiny_os1-128 bilinear_skip \
+        --drives os1-128-real sim:3:100
 
     .venv/bin/python benchmarks/bench_downstream.py --drives kitti-real sim:7 sim:11 \\
         --models bilinear_skip tulip_tiny --keep all 0.5 0.7 confident --orders 5
@@ -42,10 +51,19 @@ from flashsr.odometry import ate_rmse, kiss_icp_poses, map_chamfer, read_kitti_p
 
 
 def load_drive(spec: str, sensor: str, workdir: Path) -> tuple[str, list[np.ndarray], np.ndarray | None]:
-    """``(name, scans (F, (N_i, 4)), reference poses (F, 4, 4) or None)`` of a drive spec (module docstring)."""
+    """``(name, scans (F, (N_i, C)), reference poses (F, 4, 4) or None)`` of a drive spec (module docstring)."""
     if spec == "kitti-real":
         files = sorted((real_data_root() / "kitti-hdl64").glob("kitti_raw_seqA_*.bin"))
         return spec, [read_scan(f) for f in files], None
+    if spec == "os1-128-real":
+        pcap = real_data_root() / "pcap"
+        spec = f"capture:{pcap / 'OS-1-128_v2.3.0_1024x10_lb_n3.pcap'}:{pcap / 'OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt'}"
+    if spec.startswith("capture:"):
+        from flashsr.sources import open_capture
+
+        _, pcap, poses = spec.split(":")
+        scans = [rot.points[:, :4] for rot in open_capture(pcap)]
+        return Path(pcap).name, scans, read_kitti_poses(poses)[:len(scans)]
     if spec.startswith("sim:"):
         seed, frames = (spec.split(":")[1:] + ["100"])[:2]
         out = workdir / f"sim{seed}"
@@ -86,16 +104,17 @@ def main() -> None:
     p.add_argument("--drives", nargs="+", default=["kitti-real", "sim:7", "sim:11"])
     p.add_argument("--models", nargs="+", default=["bilinear_skip", "tulip_tiny"])
     p.add_argument("--keep", nargs="+", default=["all", "confident"], help="output policies to compare")
-    p.add_argument("--sensor", default="hdl64e-kitti", help="sensor of the simulated drives")
     p.add_argument("--orders", type=int, default=5, help="point orders per variant (mean and std reported)")
     p.add_argument("--map", action="store_true", help="also the map Chamfer distance (drives with poses)")
     args = p.parse_args()
     print(f"# {' '.join(shlex.quote(a) for a in sys.argv)}\n# CPU: {platform.processor() or platform.machine()}, "
           f"{_cpu_name()}; KEEP_CONFIDENT = {KEEP_CONFIDENT}")
-    ups = {m: Upsampler.load(m) for m in args.models}
+    first = Upsampler.load(args.models[0])
+    ups = {m: first if i == 0 else Upsampler.load(m, sensor=first.sensor) for i, m in enumerate(args.models)}
+    simulated = "hdl64e-kitti" if first.sensor.name.startswith("kitti") else first.sensor.name
     with tempfile.TemporaryDirectory() as tmp:
         for spec in args.drives:
-            name, scans, ref = load_drive(spec, args.sensor, Path(tmp))
+            name, scans, ref = load_drive(spec, simulated, Path(tmp))
             ref_est = ref if ref is not None else kiss_icp_poses(scans)
             hi_map = world_map(scans, ref) if args.map and ref is not None else None
             print(f"\n## {name}: {len(scans)} frames, reference: {'poses file' if ref is not None else 'KISS-ICP on the high-res scans'}")

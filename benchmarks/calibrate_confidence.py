@@ -4,7 +4,8 @@ Each frame: a simulated full-resolution scan (seeds 5000.., never a training see
 training scans were simulated with (the HDL-64E with its real laser table for the ``kitti-*`` projections, else
 the model's own sensor), projected onto the model's sensor, rows ``offset::factor`` kept
 (:func:`flashsr.infer.low_res_input`), predicted back with the model, and every predicted point compared with the
-full scan: the table holds, per bracket kind, the share of predicted points within 0.5 m of a true return. With
+full scan: the table holds, per bracket kind and agreement with the strongest interpolation, the share of
+predicted points within 0.5 m of a true return. With
 ``--catalogue`` the table of each shipped model is written into ``flashsr/weights/pretrained.json`` (key
 ``confidence``), so no value there is typed in by hand; a baseline's table is printed (``bilinear_skip``'s is
 ``flashsr.confidence.DEFAULT_TABLE``).
@@ -30,13 +31,14 @@ from flashsr.simulate import simulate_scan
 
 
 def samples(up: Upsampler, frames: int, seed: int):
-    """``(low, prediction, truth)`` range images in metres of ``frames`` simulated scans (module docstring)."""
+    """``(low, prediction, interpolation, truth)`` range images in metres of ``frames`` simulated scans (module
+    docstring)."""
     simulated = "hdl64e-kitti" if up.sensor.name.startswith("kitti") else up.sensor
     for i in tqdm(range(frames), desc=f"calibrate on {up.sensor.name}", unit="scan", disable=None):
         points = simulate_scan(simulated, seed=seed + i).points
         _, low = low_res_input(points, up.sensor, up.factor, up.offset, drop_beams=up.factor)
         truth = project(points, up.sensor).range
-        yield low, up.predict(low, keep="all").range[0], truth
+        yield low, up.predict(low, keep="all").range[0], up.interpolation(low[None])[0], truth
 
 
 def main() -> None:
@@ -44,12 +46,14 @@ def main() -> None:
     p.add_argument("models", nargs="+", help="shipped model or baseline names")
     p.add_argument("--frames", type=int, default=24)
     p.add_argument("--seed", type=int, default=5000)
+    p.add_argument("--tolerance", type=float, default=0.5, help="a point is right within this many metres")
     p.add_argument("--catalogue", action="store_true", help="write the shipped models' tables into pretrained.json")
     args = p.parse_args()
     cat = json.loads(CATALOGUE.read_text())
     for name in args.models:
         up = Upsampler.load(name)
-        table, counts = calibrate(samples(up, args.frames, args.seed), up.factor, up.offset)
+        table, counts = calibrate(samples(up, args.frames, args.seed), up.factor, up.offset,
+                                  tolerance_m=args.tolerance)
         print(f"{name} on {up.sensor.name}: {table}\n  predicted points per kind: {counts}")
         if args.catalogue and name in shipped_models():
             cat["models"][name]["confidence"] = {

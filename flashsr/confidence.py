@@ -10,12 +10,16 @@ about it, its *bracket*: the two measured rows around it.
 - **beyond**: rows outside the input's measured rows (above the top beam or below the bottom one): outside the
   sensor's measured vertical field of view (the output policy drops them unless asked, :mod:`flashsr.infer`).
 
+Each kind has two values: for predictions that agree with the strongest interpolation (``bilinear_skip``, within
+:data:`AGREE_TOL`) and for those that depart from it. Two estimators that agree are more often right, and points
+that depart from the interpolation are what hurt a robot's odometry most (``benchmarks/README.md``, "Downstream").
+
 Measured points have confidence 1. Each value is the fraction of predicted points of that kind that land within
 :attr:`ConfidenceTable.tolerance_m` of the true range *and* where the sensor has a return, measured on simulated
 scans (never on real ones) by :func:`calibrate`; ``benchmarks/calibrate_confidence.py`` makes the shipped tables
 (``flashsr/weights/pretrained.json``, key ``confidence``) and ``tests/test_confidence.py`` checks them against the
-real KITTI scans. The table depends on the model, not on the frame, so the confidence costs one table look-up
-per pixel.
+real KITTI scans. The table depends on the model, not on the frame, so the confidence costs one interpolation
+and one table look-up per pixel.
 """
 from __future__ import annotations
 
@@ -32,45 +36,62 @@ JUMP_EDGES = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0)
 MEASURED, OPEN, BEYOND = -1, len(JUMP_EDGES), len(JUMP_EDGES) + 1
 
 
+#: A prediction *departs* from the strongest interpolation where they differ by more than this share of the
+#: interpolated range (or where only one of them has a return).
+AGREE_TOL = 0.03
+KINDS = len(JUMP_EDGES) + 2
+
+
 @dataclass(frozen=True)
 class ConfidenceTable:
-    """Probability that a predicted point is right, by its bracket (module docstring).
+    """Probability that a predicted point is right, by its bracket and whether it departs from the interpolation
+    (module docstring).
 
     Attributes:
-        jump: one value per bin of :data:`JUMP_EDGES`.
-        open: a bracket with one empty row.
-        beyond: rows outside the input's measured rows.
+        agree: one value per kind (the bins of :data:`JUMP_EDGES`, then open, then beyond) for predictions within
+            :data:`AGREE_TOL` of the strongest interpolation (``bilinear_skip``).
+        depart: the same kinds, for predictions that depart from it.
         tolerance_m: what "right" meant when the table was measured: ``|pred - true| < tolerance_m`` metres.
     """
 
-    jump: tuple[float, ...]
-    open: float
-    beyond: float
+    agree: tuple[float, ...]
+    depart: tuple[float, ...]
     tolerance_m: float = 0.5
 
     def __post_init__(self) -> None:
-        values = (*self.jump, self.open, self.beyond)
-        if len(self.jump) != len(JUMP_EDGES) or not all(0.0 <= v <= 1.0 for v in values):
-            raise ValueError(f"a confidence table needs {len(JUMP_EDGES)} jump values and open/beyond in [0, 1], "
+        values = (*self.agree, *self.depart)
+        if len(self.agree) != KINDS or len(self.depart) != KINDS or not all(0.0 <= v <= 1.0 for v in values):
+            raise ValueError(f"a confidence table needs {KINDS} values in [0, 1] for agree and for depart, "
                              f"got {self}")
 
     @classmethod
     def from_dict(cls, data: Mapping) -> "ConfidenceTable":
-        """The inverse of :meth:`to_dict` (catalogue entries, checkpoint metadata)."""
-        return cls(tuple(float(v) for v in data["jump"]), float(data["open"]), float(data["beyond"]),
+        """The inverse of :meth:`to_dict` (catalogue entries)."""
+        return cls(tuple(float(v) for v in data["agree"]), tuple(float(v) for v in data["depart"]),
                    float(data.get("tolerance_m", 0.5)))
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
-    def lookup(self, kind: np.ndarray) -> np.ndarray:
-        """The confidence (float32, same shape) of pixels of kind ``kind`` (:func:`bracket_kind`)."""
-        return np.array([*self.jump, self.open, self.beyond, 1.0], np.float32)[kind]  # index -1: measured
+    def lookup(self, kind: np.ndarray, departs: np.ndarray) -> np.ndarray:
+        """The confidence (float32, the shape of ``kind``) of pixels of kind ``kind`` (:func:`bracket_kind`) that
+        do or do not depart from the interpolation (bool, same shape); 1 on measured rows."""
+        values = np.array([*self.agree, *self.depart, 1.0], np.float32)  # index -1: measured
+        return values[np.where(kind == MEASURED, -1, kind + KINDS * departs)]
 
 
-#: The table of the strongest interpolation (``bilinear_skip``) on simulated HDL-64E scans
-#: (``benchmarks/calibrate_confidence.py bilinear_skip``, 24 scans): used for every model without a table of its own.
-DEFAULT_TABLE = ConfidenceTable(jump=(0.832, 0.728, 0.776, 0.707, 0.362, 0.061, 0.012), open=0.578, beyond=0.797)
+def departs_from(pred_m: np.ndarray, interp_m: np.ndarray, tol: float = AGREE_TOL) -> np.ndarray:
+    """Where a prediction departs from the interpolation (both ``(..., H, W)`` metres): their difference exceeds
+    ``tol`` of the interpolated range, or only one of them has a return."""
+    with np.errstate(invalid="ignore"):
+        return np.where(interp_m > 0, np.abs(pred_m - interp_m) > tol * interp_m, pred_m > 0)
+
+
+#: The table of the strongest interpolation (``bilinear_skip``, which never departs from itself: its ``depart``
+#: values are its ``agree`` ones) on simulated HDL-64E scans (``benchmarks/calibrate_confidence.py
+#: bilinear_skip``): used for every model without a table of its own.
+DEFAULT_TABLE = ConfidenceTable(agree=(0.832, 0.728, 0.776, 0.707, 0.362, 0.061, 0.012, 0.578, 0.797),
+                                depart=(0.832, 0.728, 0.776, 0.707, 0.362, 0.061, 0.012, 0.578, 0.797))
 
 
 def bracket_kind(low_m: np.ndarray, factor: int, offset: int = 0) -> np.ndarray:
@@ -89,32 +110,32 @@ def bracket_kind(low_m: np.ndarray, factor: int, offset: int = 0) -> np.ndarray:
     return out
 
 
-def confidence_image(low_m: np.ndarray, factor: int, offset: int = 0,
-                     table: ConfidenceTable = DEFAULT_TABLE) -> np.ndarray:
-    """``(..., h, W)`` measured rows in metres -> ``(..., factor*h, W)`` float32 confidence: 1 on the measured
-    rows, the table's value of each predicted pixel's kind (:func:`bracket_kind`) elsewhere."""
-    return table.lookup(bracket_kind(low_m, factor, offset))
-
-
-def calibrate(samples: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], factor: int, offset: int = 0, *,
-              tolerance_m: float = 0.5, min_count: int = 50) -> tuple[ConfidenceTable, dict[str, int]]:
-    """Measure a table from ``(low (h, W), prediction (H, W), truth (H, W))`` range images in metres (a model's
-    prediction of simulated scans and the full scans): per kind, the share of predicted points (> 0) that have a
-    true return within ``tolerance_m``. A kind seen fewer than ``min_count`` times takes the value of the next
-    smaller jump bin (``open``, ``beyond``: 0). Returns the table and the number of predicted points per kind."""
-    kinds = len(JUMP_EDGES) + 2
-    hits, seen = np.zeros(kinds), np.zeros(kinds)
-    for low, pred, truth in samples:
+def calibrate(samples: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], factor: int,
+              offset: int = 0, *, tolerance_m: float = 0.5,
+              min_count: int = 50) -> tuple[ConfidenceTable, dict[str, int]]:
+    """Measure a table from ``(low (h, W), prediction (H, W), interpolation (H, W), truth (H, W))`` range images
+    in metres (a model's prediction of simulated scans, the strongest interpolation's, and the full scans): per
+    kind and agreement, the share of predicted points (> 0) that have a true return within ``tolerance_m``. A
+    cell seen fewer than ``min_count`` times takes its ``agree`` value (a ``depart`` cell) or the next smaller
+    jump bin's (an ``agree`` jump bin; open, beyond: 0). Returns the table and the points counted per cell."""
+    cells = 2 * KINDS
+    hits, seen = np.zeros(cells), np.zeros(cells)
+    for low, pred, interp, truth in samples:
         kind = bracket_kind(low, factor, offset)
+        cell = kind + KINDS * departs_from(pred, interp)
         predicted = (pred > 0) & (kind != MEASURED)
         right = predicted & (truth > 0) & (np.abs(pred - truth) < tolerance_m)
-        seen += np.bincount(kind[predicted], minlength=kinds)
-        hits += np.bincount(kind[right], minlength=kinds)
-    share = np.divide(hits, seen, out=np.zeros(kinds), where=seen >= min_count)
+        seen += np.bincount(cell[predicted], minlength=cells)
+        hits += np.bincount(cell[right], minlength=cells)
+    share = np.divide(hits, seen, out=np.zeros(cells), where=seen >= min_count)
     for k in range(1, len(JUMP_EDGES)):
         if seen[k] < min_count:
             share[k] = share[k - 1]
+    for k in range(KINDS):
+        if seen[KINDS + k] < min_count:
+            share[KINDS + k] = share[k]
     names = [f"jump>={e}" for e in JUMP_EDGES] + ["open", "beyond"]
-    table = ConfidenceTable(tuple(round(float(v), 3) for v in share[:len(JUMP_EDGES)]),
-                            round(float(share[OPEN]), 3), round(float(share[BEYOND]), 3), tolerance_m)
-    return table, dict(zip(names, seen.astype(int).tolist()))
+    table = ConfidenceTable(tuple(round(float(v), 3) for v in share[:KINDS]),
+                            tuple(round(float(v), 3) for v in share[KINDS:]), tolerance_m)
+    counts = dict(zip([f"{n} agree" for n in names] + [f"{n} depart" for n in names], seen.astype(int).tolist()))
+    return table, counts

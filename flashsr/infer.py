@@ -12,13 +12,14 @@ Decisions:
   predicted rows only. Predicted pixels outside ``valid_range`` (default 2-80 m, FLASH/TULIP) are dropped.
 - **Every predicted point has a confidence** (:mod:`flashsr.confidence`: the calibrated probability that it lies
   within 0.5 m of a real return), the last column of every output cloud (1 for measured points).
-- **Output policy** ``keep``: ``"confident"`` (default) emits the predicted points with confidence >= 
-  :data:`KEEP_CONFIDENT`, the threshold chosen by the downstream odometry benchmark
-  (``benchmarks/bench_downstream.py``, ``benchmarks/README.md`` "Downstream"); a number sets another threshold;
-  ``"all"`` emits every prediction. Except with ``"all"``, a predicted point needs two measured neighbours: rows
-  outside the input's measured rows (past the sensor's measured vertical field of view) and pixels next to an
-  empty measured pixel (an open bracket) are never emitted (measured: ``tulip_tiny``'s open-bracket points, 79 %
-  of them within 0.5 m, doubled KISS-ICP's RPE on the real KITTI frames). Evaluation scores the raw prediction.
+- **Output policy** ``keep``: ``"confident"`` (default) emits the predicted points with confidence >=
+  :data:`KEEP_CONFIDENT` on which the model and the strongest interpolation agree
+  (:func:`flashsr.confidence.departs_from`), the policy chosen by the downstream odometry benchmark
+  (``benchmarks/bench_downstream.py``, ``benchmarks/README.md`` "Downstream": points that depart from the
+  interpolation made KISS-ICP worse even where they were more often right); a number emits the points with
+  confidence >= it, departing or not; ``"all"`` emits every prediction. Except with ``"all"``, predicted rows
+  outside the input's measured rows (past the sensor's measured vertical field of view) are never emitted.
+  Evaluation scores the raw prediction.
 - Predicted points carry the input's extra columns (intensity, ...) as 0; with ``with_std`` one more column holds
   the MC-dropout std in metres (0 for measured points), before the confidence.
 - ``drop_beams=K`` simulates a low-res sensor from a high-res scan: only points whose high-res row
@@ -44,7 +45,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from flashsr.confidence import BEYOND, DEFAULT_TABLE, OPEN, ConfidenceTable, bracket_kind
+from flashsr.confidence import BEYOND, DEFAULT_TABLE, ConfidenceTable, bracket_kind, departs_from
 from flashsr.errors import UsageError
 from flashsr.models import create_model, is_learned, list_models
 from flashsr.models.interpolate import BASELINES
@@ -236,6 +237,7 @@ class Upsampler:
         self.encoding = check_encoding(encoding)
         self.edge_filter = edge_filter
         self._compiled: nn.Module | None = None
+        self._interpolation: nn.Module | None = None
         if not 0 <= offset < self.factor:
             raise ValueError(f"need 0 <= offset < factor, got offset={offset}, factor={self.factor}")
 
@@ -405,16 +407,28 @@ class Upsampler:
         rows of ``low_m`` ``(B, h, W)`` copied back (std 0, confidence 1 there)."""
         pred = clip_range(raw, *self.valid_range).cpu().numpy()
         kind = bracket_kind(low_m, self.factor, self.offset)
-        confidence = self.confidence.lookup(kind)
-        threshold = keep_threshold(self.keep if keep is None else keep)
+        departs = departs_from(pred, self.interpolation(low_m))
+        confidence = self.confidence.lookup(kind, departs)
+        keep = self.keep if keep is None else keep
+        threshold = keep_threshold(keep)
         if threshold is not None:
-            pred[(confidence < threshold) | (kind == BEYOND) | (kind == OPEN)] = 0.0
+            drop = (confidence < threshold) | (kind == BEYOND)
+            pred[drop | departs if keep == "confident" else drop] = 0.0
         pred[:, self.offset::self.factor] = low_m
         confidence[pred <= 0] = 0.0
         if std is not None:
             std = std.cpu().numpy()
             std[:, self.offset::self.factor] = 0.0
         return Prediction(pred, confidence, std)
+
+    def interpolation(self, low_m: np.ndarray) -> np.ndarray:
+        """The strongest interpolation (``bilinear_skip``) of ``(B, h, W)`` metres -> ``(B, H, W)`` metres, which
+        the confidence compares every prediction with (:func:`flashsr.confidence.departs_from`)."""
+        if self._interpolation is None:
+            self._interpolation = create_model(BASELINES[0], upscale=self.factor, encoding=self.encoding)
+        x = to_network(torch.from_numpy(np.ascontiguousarray(low_m, np.float32)), self.encoding)[:, None]
+        with torch.inference_mode():
+            return from_network(self._interpolation(x), self.encoding)[:, 0].numpy()
 
     def upsample_image(self, low_m: np.ndarray, **mc) -> np.ndarray:
         """``(h, W)`` -> ``(H, W)`` (or ``(B, h, W)`` -> ``(B, H, W)``) metres; ``mc`` as in :meth:`predict`."""

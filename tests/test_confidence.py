@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from flashsr.cli import main
-from flashsr.confidence import (BEYOND, DEFAULT_TABLE, JUMP_EDGES, MEASURED, OPEN, ConfidenceTable, bracket_kind,
-                                calibrate, confidence_image)
+from flashsr.confidence import (BEYOND, DEFAULT_TABLE, JUMP_EDGES, KINDS, MEASURED, OPEN, ConfidenceTable,
+                                bracket_kind, calibrate, departs_from)
 from flashsr.infer import Upsampler, keep_rows
 from flashsr.io import ScanFileError, read_scan
 from flashsr.models import create_model
@@ -43,13 +43,19 @@ def test_bracket_kind_matches_the_slow_reference(factor, offset):
     assert np.array_equal(bracket_kind(low, factor, offset), _slow_kind(low, factor, offset))
 
 
-def test_confidence_image_is_one_on_measured_rows_and_the_table_elsewhere():
+def test_confidence_is_one_on_measured_rows_and_the_table_elsewhere():
     low = np.array([[10.0, 10.0, 0.0], [10.2, 30.0, 10.0]], np.float32)
-    table = ConfidenceTable(jump=(0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3), open=0.2, beyond=0.1)
-    conf = confidence_image(low, 4, 0, table)
+    agree = (0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1)
+    table = ConfidenceTable(agree=agree, depart=tuple(v / 2 for v in agree))
+    interp = np.full((8, 3), 10.0, np.float32)
+    pred = interp.copy()
+    pred[1:4, 0] = 10.1  # within 3 %: agrees
+    pred[1:4, 1] = 20.0  # departs
+    conf = table.lookup(bracket_kind(low, 4), departs_from(pred, interp))
     assert conf.shape == (8, 3) and (conf[0::4] == 1).all()
-    assert np.allclose(conf[1:4, 0], 0.9) and np.allclose(conf[1:4, 1], 0.3)  # jump 0.02 and 2.0
+    assert np.allclose(conf[1:4, 0], 0.9) and np.allclose(conf[1:4, 1], 0.15)  # jump 0.02 agreeing, 2.0 departing
     assert np.allclose(conf[1:4, 2], 0.2) and np.allclose(conf[5:], 0.1)  # open bracket, beyond the last row
+    assert departs_from(np.array([0.0, 5.0]), np.array([5.0, 0.0])).all()  # only one of them has a return
 
 
 def test_calibrate_counts_right_points_per_kind():
@@ -58,15 +64,17 @@ def test_calibrate_counts_right_points_per_kind():
     pred[1:4] = [[10.1, 20.0]] * 3  # smooth column right, edge column wrong
     truth = pred.copy()
     truth[1:4, 1] = 30.0
-    table, counts = calibrate([(low, pred, truth)], 4, min_count=1)
-    assert table.jump[0] == 1.0 and table.jump[-1] == 0.0 and counts["jump>=0.0"] == 3 == counts["jump>=1.0"]
+    table, counts = calibrate([(low, pred, pred, truth)], 4, min_count=1)
+    assert table.agree[0] == 1.0 and table.agree[len(JUMP_EDGES) - 1] == 0.0
+    assert counts["jump>=0.0 agree"] == 3 == counts["jump>=1.0 agree"] and counts["jump>=0.0 depart"] == 0
+    assert table.depart == table.agree  # never seen departing: the agree values
 
 
 def test_default_table_is_calibrated_on_the_real_kitti_scans_within_a_tolerance(real_data):
     """The simulated calibration predicts the share of right points on real scans: per kind with enough points,
     the table's value is within 0.15 of the share measured on the 7 real KITTI scans."""
     up = Upsampler.load("bilinear_skip")
-    hits, seen = np.zeros(len(JUMP_EDGES) + 2), np.zeros(len(JUMP_EDGES) + 2)
+    hits, seen = np.zeros(KINDS), np.zeros(KINDS)
     for path in sorted((real_data / "kitti-hdl64").glob("*.bin")):
         points = read_scan(path)
         low = project(keep_rows(points, SENSOR, 4), SENSOR.low_res(4)).range
@@ -77,7 +85,7 @@ def test_default_table_is_calibrated_on_the_real_kitti_scans_within_a_tolerance(
         right = predicted & (truth > 0) & (np.abs(pred - truth) < DEFAULT_TABLE.tolerance_m)
         seen += np.bincount(kind[predicted], minlength=len(seen))
         hits += np.bincount(kind[right], minlength=len(seen))
-    values = np.array([*DEFAULT_TABLE.jump, DEFAULT_TABLE.open, DEFAULT_TABLE.beyond])
+    values = np.array(DEFAULT_TABLE.agree)
     enough = seen > 2000
     assert enough.sum() >= 6
     assert np.abs(values[enough] - hits[enough] / seen[enough]).max() < 0.15
