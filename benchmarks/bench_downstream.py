@@ -56,8 +56,8 @@ def load_drive(spec: str, sensor: str, workdir: Path) -> tuple[str, list[np.ndar
         files = sorted((real_data_root() / "kitti-hdl64").glob("kitti_raw_seqA_*.bin"))
         return spec, [read_scan(f) for f in files], None
     if spec == "os1-128-real":
-        pcap = real_data_root() / "pcap"
-        spec = f"capture:{pcap / 'OS-1-128_v2.3.0_1024x10_lb_n3.pcap'}:{pcap / 'OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt'}"
+        stem = real_data_root() / "pcap" / "OS-1-128_v2.3.0_1024x10_lb_n3"
+        spec = f"capture:{stem}.pcap:{stem}_poses_kitti.txt"
     if spec.startswith("capture:"):
         from flashsr.sources import open_capture
 
@@ -117,9 +117,11 @@ def main() -> None:
             name, scans, ref = load_drive(spec, simulated, Path(tmp))
             ref_est = ref if ref is not None else kiss_icp_poses(scans)
             hi_map = world_map(scans, ref) if args.map and ref is not None else None
-            print(f"\n## {name}: {len(scans)} frames, reference: {'poses file' if ref is not None else 'KISS-ICP on the high-res scans'}")
-            print("| input | points / frame | ATE RMSE m | RPE m / frame |" + (" map CD m² |" if hi_map is not None else ""))
-            print("|---|---|---|---|" + ("---|" if hi_map is not None else ""))
+            source = "poses file" if ref is not None else "KISS-ICP on the high-res scans"
+            print(f"\n## {name}: {len(scans)} frames, reference: {source}")
+            extra = ("", "") if hi_map is None else (" map CD m² |", "---|")
+            print("| input | points / frame | ATE RMSE m | RPE m / frame |" + extra[0])
+            print("|---|---|---|---|" + extra[1])
 
             def report(label: str, clouds: list[np.ndarray], measured: list[int]) -> None:
                 t = time.perf_counter()

@@ -140,7 +140,7 @@ def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 
 
     def run(chunk: list[tuple[Path, Path, np.ndarray, np.ndarray]]) -> None:
         pred = upsampler.predict(np.stack([image for *_, image in chunk]), mc_samples=mc_samples,
-                                 max_rel_std=max_rel_std)
+                                 max_rel_std=max_rel_std, sensor=sensor)
         for i, (src, dst, points, _) in enumerate(chunk):
             std = pred.std[i] if with_std else None
             writes.append((src, dst, pool.submit(_write, dst, points, pred.range[i], pred.confidence[i], std,

@@ -9,7 +9,9 @@ Decisions:
 - **Measured data is never altered.** The output image holds the input rows ``offset::factor`` bit-exactly; the
   output point cloud is *every* input point, in input order, bit-exactly (also points that lost their pixel to
   another point, or that fall outside the low-res field of view), followed by the points unprojected from the
-  predicted rows only. Predicted pixels outside ``valid_range`` (default 2-80 m, FLASH/TULIP) are dropped.
+  predicted rows only. Predicted pixels outside the valid range are dropped: ``valid_range`` when set, else the
+  model's training window (2-80 m for the shipped models and official checkpoints, FLASH/TULIP), else the
+  target sensor's own ``min_range``-``max_range`` (:meth:`Upsampler.output_range`).
 - **Every predicted point has a confidence** (:mod:`flashsr.confidence`: the calibrated probability that it lies
   within 0.5 m of a real return), the last column of every output cloud (1 for measured points).
 - **Output policy** ``keep``: ``"confident"`` (default) emits the predicted points with confidence >=
@@ -206,7 +208,7 @@ class Upsampler:
         offset: low-res rows are high-res rows ``offset::factor`` (TULIP: 0).
         device: torch device (``"cpu"``, ``"cuda"``, ``"cuda:1"``).
         amp: autocast the model (float16 on CUDA, bfloat16 on CPU).
-        valid_range: predicted ranges outside ``[min, max]`` metres are dropped.
+        valid_range: predicted ranges outside ``[min, max]`` metres are dropped; None: :meth:`output_range`.
         input_window: when set, input pixels outside ``[min, max]`` metres are zeroed *before the model* (official
             FLASH training did this); the measured rows copied to the output stay unfiltered.
         encoding: the model's network space (:func:`flashsr.projection.to_network`): ``"log"`` (TULIP/FLASH and
@@ -220,7 +222,7 @@ class Upsampler:
 
     def __init__(self, model: nn.Module, *, sensor: "Sensor | str | dict" = DEFAULT_SENSOR,
                  factor: int | None = None, offset: int = 0, device: "str | torch.device" = "cpu",
-                 amp: bool = False, valid_range: tuple[float, float] = (2.0, 80.0),
+                 amp: bool = False, valid_range: tuple[float, float] | None = None,
                  input_window: tuple[float, float] | None = None, encoding: str = "log",
                  edge_filter: float | None = None, keep: "str | float" = "confident",
                  confidence: ConfidenceTable = DEFAULT_TABLE) -> None:
@@ -231,7 +233,8 @@ class Upsampler:
         self.sensor = get_sensor(sensor)
         self.factor = factor or model_upscale(model)
         self.offset, self.amp = offset, amp
-        self.valid_range, self.input_window = check_range(valid_range), input_window
+        self.valid_range = None if valid_range is None else check_range(valid_range)
+        self.input_window = input_window
         keep_threshold(keep)
         self.keep, self.confidence = keep, confidence
         self.encoding = check_encoding(encoding)
@@ -325,7 +328,8 @@ class Upsampler:
         if sensor is not None:
             check_trained_sensor(get_sensor(DEFAULT_SENSOR), get_sensor(sensor), str(path))
         return cls(load_official(checkpoint, family, **overrides), sensor=sensor or DEFAULT_SENSOR, factor=4,
-                   device=device, amp=amp, input_window=(2.0, 80.0) if family.startswith("flash") else None)
+                   device=device, amp=amp, input_window=(2.0, 80.0) if family.startswith("flash") else None,
+                   valid_range=(2.0, 80.0))
 
     @classmethod
     def load(cls, spec: "str | Path", *, device: "str | torch.device" = "cpu", amp: bool = False,
@@ -385,12 +389,25 @@ class Upsampler:
             pred = pred.masked_fill(drop.to(pred.device), 0.0)
         return pred, std
 
+    def output_range(self, sensor: Sensor | None = None) -> tuple[float, float]:
+        """``(min, max)`` metres of emitted predictions on ``sensor`` (default: the Upsampler's):
+        ``valid_range`` when set, else the model's training window (``input_window``), else the sensor's
+        ``min_range``-``max_range``."""
+        if self.valid_range is not None:
+            return self.valid_range
+        if self.input_window is not None:
+            return self.input_window
+        sensor = sensor or self.sensor
+        return sensor.min_range, sensor.max_range
+
     def predict(self, low_m: np.ndarray, *, mc_samples: int = 0, max_rel_std: float = 0.03,
-                mc_batch: int = 8, keep: "str | float | None" = None) -> Prediction:
+                mc_batch: int = 8, keep: "str | float | None" = None,
+                sensor: Sensor | None = None) -> Prediction:
         """Up-sample ``(B, h, W)`` (or ``(h, W)``) low-res range images in metres; see :class:`Prediction`.
 
-        The raw prediction (:meth:`predict_raw`) is kept within ``valid_range``, the output policy ``keep``
-        (default: the Upsampler's) applied and the measured rows copied back exactly.
+        The raw prediction (:meth:`predict_raw`) is kept within :meth:`output_range` of ``sensor`` (default:
+        the Upsampler's), the output policy ``keep`` (default: the Upsampler's) applied and the measured rows
+        copied back exactly.
         """
         low = np.asarray(low_m, dtype=np.float32)
         low = low[None] if low.ndim == 2 else low
@@ -398,14 +415,14 @@ class Upsampler:
             raise ValueError(f"expected (h, W) or (B, h, W) range images, got shape {low.shape}")
         pred, std = self.predict_raw(torch.from_numpy(low), mc_samples=mc_samples, max_rel_std=max_rel_std,
                                      mc_batch=mc_batch)
-        return self.finish(low, pred, std, keep=keep)
+        return self.finish(low, pred, std, keep=keep, sensor=sensor)
 
     def finish(self, low_m: np.ndarray, raw: torch.Tensor, std: torch.Tensor | None = None, *,
-               keep: "str | float | None" = None) -> Prediction:
+               keep: "str | float | None" = None, sensor: Sensor | None = None) -> Prediction:
         """The last step of :meth:`predict`: a raw prediction ``(B, H, W)`` metres (:meth:`predict_raw`) kept
-        within ``valid_range``, the output policy ``keep`` (default: the Upsampler's) applied, with the measured
-        rows of ``low_m`` ``(B, h, W)`` copied back (std 0, confidence 1 there)."""
-        pred = clip_range(raw, *self.valid_range).cpu().numpy()
+        within :meth:`output_range` of ``sensor``, the output policy ``keep`` (default: the Upsampler's) applied,
+        with the measured rows of ``low_m`` ``(B, h, W)`` copied back (std 0, confidence 1 there)."""
+        pred = clip_range(raw, *self.output_range(sensor)).cpu().numpy()
         kind = bracket_kind(low_m, self.factor, self.offset)
         departs = departs_from(pred, self.interpolation(low_m))
         confidence = self.confidence.lookup(kind, departs)
@@ -475,7 +492,7 @@ class Upsampler:
         for start in range(0, len(inputs), batch):
             chunk = inputs[start:start + batch]
             pred = self.predict(np.stack([image for _, image in chunk]), mc_samples=mc_samples,
-                                max_rel_std=max_rel_std, keep=keep)
+                                max_rel_std=max_rel_std, keep=keep, sensor=sensor)
             for i, (points, _) in enumerate(chunk):
                 std = pred.std[i] if with_std else None
                 out.append(self.merge_points(points, pred.range[i], pred.confidence[i], std, sensor))

@@ -124,6 +124,19 @@ def test_range_option_bounds_the_predicted_points(kitti_scan):
         Upsampler(create_model("bilinear"), valid_range=(10.0, 5.0))
 
 
+def test_the_valid_range_comes_from_the_option_the_model_or_the_sensor():
+    """``--range`` first, then the model's training window (the shipped models: 2-80 m), else the sensor's own
+    range: an Ouster measures from close by, so an interpolation on it is not cut at 2 m."""
+    ouster = get_sensor("os1-64-1024")
+    assert Upsampler.load("tulip_tiny").output_range() == (2.0, 80.0)
+    up = Upsampler.load("bilinear_skip", sensor=ouster)
+    assert up.output_range() == (ouster.min_range, ouster.max_range) and ouster.min_range < 2.0
+    low = np.full((16, 1024), 1.0, np.float32)  # a wall 1 m away
+    assert (up.predict(low, keep="all", sensor=ouster).range[0][1:61] > 0).all()
+    up.valid_range = (2.0, 80.0)
+    assert (up.predict(low, keep="all", sensor=ouster).range[0][1:61:4] == 0).all()
+
+
 def test_api_refuses_what_the_cli_refuses(real_data, kitti_scan, tmp_path, capsys):
     """A high-res scan without drop_beams and a scan of another sensor: refused by Upsampler.upsample exactly as
     by flashsr upsample (which skips the file with the same reason)."""

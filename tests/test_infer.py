@@ -15,7 +15,7 @@ def _rows_as_bytes(points: np.ndarray) -> set[bytes]:
 
 
 def _check_output(up: Upsampler, kept: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """Input first and bit-exact with confidence 1, then the predicted points, which must lie within 2-80 m with
+    """Input first and bit-exact with confidence 1, then the predicted points, which must lie within the output range with
     a confidence in (0, 1]; returns the predicted points without their confidence."""
     assert out.dtype == np.float32 and out.shape[1] == kept.shape[1] + 1
     assert out[:len(kept), :-1].tobytes() == kept.tobytes() and (out[:len(kept), -1] == 1).all()
@@ -24,7 +24,8 @@ def _check_output(up: Upsampler, kept: np.ndarray, out: np.ndarray) -> np.ndarra
     assert ((new[:, -1] > 0) & (new[:, -1] <= 1)).all()
     new = new[:, :-1]
     dist = np.linalg.norm(new[:, :3], axis=1)
-    assert ((dist > 1.99) & (dist < 80.01)).all()
+    lo, hi = up.output_range()
+    assert ((dist > lo - 0.01) & (dist < hi + 0.01)).all()
     assert (new[:, 3:] == 0).all()
     return new
 

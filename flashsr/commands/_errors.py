@@ -164,8 +164,8 @@ def add_output_policy(p: argparse.ArgumentParser) -> None:
                         f"{KEEP_CONFIDENT}, chosen by the downstream odometry benchmark, within the measured "
                         "vertical field of view), a threshold in [0, 1], or 'all' (every prediction)")
     p.add_argument("--range", nargs=2, type=float, default=None, metavar=("MIN", "MAX"),
-                   help="emit predicted points from MIN to MAX metres (default: the model's, 2-80 m for the "
-                        "shipped models)")
+                   help="emit predicted points from MIN to MAX metres (default: the model's training window, "
+                        "2-80 m for the shipped models, else the sensor's own range, e.g. an Ouster's)")
 
 
 def apply_output_policy(upsampler: "Upsampler", args: argparse.Namespace) -> None:
