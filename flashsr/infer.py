@@ -89,6 +89,10 @@ def check_range(valid_range: tuple[float, float]) -> tuple[float, float]:
     return lo, hi
 
 
+#: Nearest emitted prediction, metres, on a sensor that states no minimum range: nearer "returns" of an
+#: interpolation are overshoots between a return and an empty pixel, not surfaces.
+MIN_RANGE_M = 0.5
+
 #: Share of a scan's points off the low-res rows above which it is taken for a full-resolution scan.
 MAX_OFF_ROWS = 0.5
 
@@ -392,13 +396,13 @@ class Upsampler:
     def output_range(self, sensor: Sensor | None = None) -> tuple[float, float]:
         """``(min, max)`` metres of emitted predictions on ``sensor`` (default: the Upsampler's):
         ``valid_range`` when set, else the model's training window (``input_window``), else the sensor's
-        ``min_range``-``max_range``."""
+        ``min_range``-``max_range`` (:data:`MIN_RANGE_M` where the sensor states no minimum)."""
         if self.valid_range is not None:
             return self.valid_range
         if self.input_window is not None:
             return self.input_window
         sensor = sensor or self.sensor
-        return sensor.min_range, sensor.max_range
+        return sensor.min_range or MIN_RANGE_M, sensor.max_range
 
     def predict(self, low_m: np.ndarray, *, mc_samples: int = 0, max_rel_std: float = 0.03,
                 mc_batch: int = 8, keep: "str | float | None" = None,

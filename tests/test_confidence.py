@@ -130,7 +130,7 @@ def test_the_valid_range_comes_from_the_option_the_model_or_the_sensor():
     ouster = get_sensor("os1-64-1024")
     assert Upsampler.load("tulip_tiny").output_range() == (2.0, 80.0)
     up = Upsampler.load("bilinear_skip", sensor=ouster)
-    assert up.output_range() == (ouster.min_range, ouster.max_range) and ouster.min_range < 2.0
+    assert up.output_range() == (ouster.min_range or 0.5, ouster.max_range) and up.output_range()[0] < 2.0
     low = np.full((16, 1024), 1.0, np.float32)  # a wall 1 m away
     assert (up.predict(low, keep="all", sensor=ouster).range[0][1:61] > 0).all()
     up.valid_range = (2.0, 80.0)

@@ -32,6 +32,7 @@ def _check_output(up: Upsampler, kept: np.ndarray, out: np.ndarray) -> np.ndarra
 
 def test_bicubic_drop_beams_gives_4x_returns_and_keeps_input(kitti_scan):
     up = Upsampler.from_name("bicubic")
+    up.valid_range = (2.0, 80.0)  # the TULIP/FLASH window
     out = up.upsample(kitti_scan, drop_beams=4, keep="all")
     kept = up.keep_beams(kitti_scan, SENSOR, 4)
     assert 0.2 * len(kitti_scan) < len(kept) < 0.3 * len(kitti_scan)
