@@ -246,13 +246,23 @@ def project(points: np.ndarray, sensor: Sensor, *, order: Literal["last", "close
 
 def pixel_directions(sensor: Sensor) -> np.ndarray:
     """Unit ray direction of every pixel, ``(H, W, 3)`` float64, so that ``point = range * dir`` (+ beam height)."""
-    if "dirs" not in sensor._cache:
+    def build() -> np.ndarray:
         elev = np.radians(sensor.row_elevations_deg())[:, None]
         az = column_azimuths(sensor)[None, :]
-        sensor._cache["dirs"] = np.stack(
-            [np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev) * np.ones_like(az)], axis=-1
-        )
-    return sensor._cache["dirs"]
+        return np.stack([np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev) * np.ones_like(az)],
+                        axis=-1)
+
+    return sensor.derived("dirs", build)
+
+
+def pixel_offsets(sensor: Sensor) -> np.ndarray:
+    """Emitter position of every pixel, ``(H, W, 3)`` float64: ``(0, 0, row height)`` (zeros without heights)."""
+    def build() -> np.ndarray:
+        offsets = np.zeros((sensor.beams, sensor.width, 3))
+        offsets[..., 2] = sensor.row_heights_m()[:, None]
+        return offsets  # complete before Sensor.derived publishes it
+
+    return sensor.derived("offsets", build)
 
 
 def unproject(range_image: Array, sensor: Sensor, *, keep_empty: bool = False) -> Array:
@@ -266,10 +276,7 @@ def unproject(range_image: Array, sensor: Sensor, *, keep_empty: bool = False) -
         raise ValueError(f"range image shape {tuple(range_image.shape)} does not match sensor {sensor.name!r} "
                          f"({sensor.beams}, {sensor.width})")
     dirs = pixel_directions(sensor)
-    if "offsets" not in sensor._cache:
-        sensor._cache["offsets"] = np.zeros_like(dirs)
-        sensor._cache["offsets"][..., 2] = sensor.row_heights_m()[:, None]
-    offset = sensor._cache["offsets"]
+    offset = pixel_offsets(sensor)
     if isinstance(range_image, torch.Tensor):
         dirs_t = torch.as_tensor(dirs, dtype=range_image.dtype, device=range_image.device)
         off_t = torch.as_tensor(offset, dtype=range_image.dtype, device=range_image.device)

@@ -21,7 +21,7 @@ import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Callable, Literal
 
 import numpy as np
 
@@ -123,12 +123,24 @@ class Sensor:
         """True for a per-beam elevation table, False for a uniform FOV."""
         return self.elevations_deg is not None
 
+    def derived(self, key: str, build: Callable[[], np.ndarray]) -> np.ndarray:
+        """The per-sensor array ``key`` (row elevations, pixel directions, ...), from ``build()`` the first time.
+
+        Thread-safe: the array is built completely before it is published, in one atomic ``dict.setdefault``, so
+        threads sharing a sensor never see a half-built array and all get the same one (two threads may both
+        build it the first time; one result wins). Callers must not modify the array returned.
+        """
+        try:
+            return self._cache[key]
+        except KeyError:
+            return self._cache.setdefault(key, build())
+
     def _row_order(self, bottom_up: np.ndarray) -> np.ndarray:
         return bottom_up if self.row0 == "bottom" else bottom_up[::-1].copy()
 
     def row_elevations_deg(self) -> np.ndarray:
         """Elevation of each image row in degrees, ``(H,)`` float64, in row order (row 0 first)."""
-        if "elev" not in self._cache:
+        def build() -> np.ndarray:
             if self.is_table:
                 bottom_up = np.sort(np.asarray(self.elevations_deg, dtype=np.float64))
             elif self.vertical == "centers":
@@ -136,19 +148,19 @@ class Sensor:
             else:
                 step = (self.fov_up_deg - self.fov_down_deg) / self.beams
                 bottom_up = self.fov_down_deg + (np.arange(self.beams) + 0.5) * step
-            self._cache["elev"] = self._row_order(bottom_up)
-        return self._cache["elev"]
+            return self._row_order(bottom_up)
+
+        return self.derived("elev", build)
 
     def row_heights_m(self) -> np.ndarray:
         """Emitter height above the origin per row, metres, ``(H,)`` float64 (zeros without a height table)."""
-        if "heights" not in self._cache:
+        def build() -> np.ndarray:
             if self.beam_heights_m is None:
-                heights = np.zeros(self.beams)
-            else:
-                order = np.argsort(np.asarray(self.elevations_deg))
-                heights = self._row_order(np.asarray(self.beam_heights_m, dtype=np.float64)[order])
-            self._cache["heights"] = heights
-        return self._cache["heights"]
+                return np.zeros(self.beams)
+            order = np.argsort(np.asarray(self.elevations_deg))
+            return self._row_order(np.asarray(self.beam_heights_m, dtype=np.float64)[order])
+
+        return self.derived("heights", build)
 
     def low_res(self, factor: int, offset: int = 0) -> "Sensor":
         """The sensor made of rows ``offset::factor`` (what beam down-sampling keeps), as a new Sensor."""

@@ -1,5 +1,9 @@
 """Projection: exactness against SPEC 2.1, round-trip bounds, beam-table benefit, property tests."""
+import dataclasses
 import math
+import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -249,6 +253,32 @@ def test_unproject_torch_matches_numpy():
         s = get_sensor(name)
         np.testing.assert_allclose(unproject(torch.from_numpy(img), s).numpy(), unproject(img, s), atol=1e-4)
         assert unproject(img, s, keep_empty=True).shape == (64 * 1024, 3)
+
+
+def test_unproject_is_thread_safe_on_a_fresh_sensor():
+    """Threads unprojecting on a sensor whose per-sensor arrays are not yet built all get the one-thread result:
+    nobody may see a derived array (directions, emitter offsets) before it is complete. A fresh sensor each round
+    (its cache empty), 8 threads released together, a short switch interval to make a race likely."""
+    rng = np.random.default_rng(1)
+    img = (rng.uniform(2, 60, (64, 1024)) * (rng.random((64, 1024)) > 0.3)).astype(np.float32)
+    base = get_sensor("hdl64e-kitti")
+    expected = unproject(img, dataclasses.replace(base, name="reference"))
+    workers, rounds = 8, 150
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        with ThreadPoolExecutor(workers) as pool:
+            for i in range(rounds):
+                sensor, start = dataclasses.replace(base, name=f"x{i}"), threading.Barrier(workers)
+
+                def run(_: int) -> np.ndarray:
+                    start.wait()
+                    return unproject(img, sensor)
+
+                wrong = sum(not np.array_equal(r, expected) for r in pool.map(run, range(workers)))
+                assert wrong == 0, f"round {i}: {wrong} of {workers} threads differ from the one-thread result"
+    finally:
+        sys.setswitchinterval(interval)
 
 
 def test_downsample_and_clip():
