@@ -205,7 +205,8 @@ class Upsampler:
         model: maps ``(B, 1, h, W)`` network-space images to ``(B, 1, factor*h, W)``.
         sensor: default high-res sensor (name, YAML path, dict or :class:`Sensor`).
         factor: vertical factor (default: read from the model, else 4).
-        offset: low-res rows are high-res rows ``offset::factor`` (TULIP: 0).
+        offset: low-res rows are high-res rows ``offset::factor`` (TULIP: 0); every model's prediction is moved
+            onto those rows (:func:`on_rows`), so any model and interpolation works with any offset.
         device: torch device (``"cpu"``, ``"cuda"``, ``"cuda:1"``).
         amp: autocast the model (float16 on CUDA, bfloat16 on CPU).
         valid_range: predicted ranges outside ``[min, max]`` metres are dropped; None: :meth:`output_range`.
@@ -383,7 +384,8 @@ class Upsampler:
         if tuple(pred.shape[-2:]) != (h * self.factor, w):
             raise ValueError(f"model returned {tuple(pred.shape[-2:])} for input {(h, w)}, expected "
                              f"{(h * self.factor, w)} (factor {self.factor})")
-        pred = pred[:, 0].float()
+        pred = on_rows(pred[:, 0].float(), self.offset)
+        std = None if std is None else on_rows(std, self.offset)
         if self.edge_filter is not None:
             drop = torch.from_numpy(edge_pixels(low_m, self.factor, self.offset, self.edge_filter))
             pred = pred.masked_fill(drop.to(pred.device), 0.0)
@@ -445,7 +447,7 @@ class Upsampler:
             self._interpolation = create_model(BASELINES[0], upscale=self.factor, encoding=self.encoding)
         x = to_network(torch.from_numpy(np.ascontiguousarray(low_m, np.float32)), self.encoding)[:, None]
         with torch.inference_mode():
-            return from_network(self._interpolation(x), self.encoding)[:, 0].numpy()
+            return on_rows(from_network(self._interpolation(x), self.encoding)[:, 0], self.offset).numpy()
 
     def upsample_image(self, low_m: np.ndarray, **mc) -> np.ndarray:
         """``(h, W)`` -> ``(H, W)`` (or ``(B, h, W)`` -> ``(B, H, W)``) metres; ``mc`` as in :meth:`predict`."""
@@ -519,6 +521,18 @@ class Upsampler:
                      std: np.ndarray | None, sensor: Sensor) -> np.ndarray:
         """:func:`merge_points` with this model's factor and offset."""
         return merge_points(points, range_m, confidence, std, sensor, self.factor, self.offset)
+
+
+def on_rows(model_out: torch.Tensor, offset: int) -> torch.Tensor:
+    """A model's output ``(B, H, W)`` (every model puts input row ``i`` at output row ``i * factor``) moved onto the
+    high-res rows of an input made of rows ``offset::factor``: row ``r`` takes model row ``r - offset``, so the
+    measured rows land on themselves; the ``offset`` rows below the first measured row are empty (0), the model's
+    last ``offset`` rows (extrapolated past the last measured row) fall off."""
+    if not offset:
+        return model_out
+    out = torch.zeros_like(model_out)
+    out[..., offset:, :] = model_out[..., :-offset, :]
+    return out
 
 
 def keep_rows(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0) -> np.ndarray:

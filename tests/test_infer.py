@@ -208,3 +208,41 @@ def test_compile_failure_warns_and_runs_eagerly(monkeypatch):
     with pytest.warns(UserWarning, match="torch.compile failed, running the model eagerly: CppCompileError"):
         assert np.array_equal(up.compile().upsample_image(low), eager)
     assert up._compiled is None
+
+
+def _ramp() -> np.ndarray:
+    """A ``(64, 1024)`` range image of 1 m per row (10 m at row 0): linear in rows, so every linear
+    interpolation is exact on it and a prediction one row off is 1 m off."""
+    return np.repeat(10.0 + np.arange(64, dtype=np.float32)[:, None], 1024, axis=1)
+
+
+def _ramp_errors(up: Upsampler) -> np.ndarray:
+    """|error| in metres of ``up``'s predictions of the ramp on the rows between its measured ones."""
+    gt = _ramp()
+    pred = up.predict(gt[up.offset::up.factor], keep="all").range[0]
+    between = np.zeros(gt.shape, bool)
+    between[up.offset + 1:up.offset + (gt.shape[0] // up.factor - 1) * up.factor] = True
+    between[up.offset::up.factor] = False
+    assert (pred[between] > 0).all()
+    return np.abs(pred[between] - gt[between])
+
+
+@pytest.mark.parametrize("offset", [0, 1, 2, 3])
+@pytest.mark.parametrize("name", ["bilinear", "bilinear_skip"])
+def test_offset_puts_predictions_on_their_rows(name, offset):
+    """Low-res rows ``offset::4``: the interpolation between them is the ramp exactly (0.000 m) at every offset,
+    and the measured rows are the input; rows below the first measured row are not predicted."""
+    up = Upsampler(Upsampler.from_name(name).model, sensor=SENSOR, offset=offset)
+    assert _ramp_errors(up).max() < 1e-3
+    pred = up.predict(_ramp()[offset::4], keep="all").range[0]
+    assert (pred[offset::4] == _ramp()[offset::4]).all() and (pred[:offset] == 0).all()
+
+
+@pytest.mark.parametrize("offset", [1, 3])
+def test_offset_of_a_learned_model_is_as_good_as_offset_0(offset):
+    """A shipped model (residual on the interpolation) is as close to the ramp at offset k as at offset 0 (one row
+    off would be 1 m off)."""
+    base = Upsampler.load("tulip_tiny")
+    shifted = Upsampler(base.model, sensor=base.sensor, offset=offset, input_window=base.input_window,
+                        confidence=base.confidence)
+    assert np.median(_ramp_errors(shifted)) < np.median(_ramp_errors(base)) + 0.05
