@@ -312,7 +312,14 @@ class Upsampler:
                 model, meta = load_model(path, device=str(device))
             except Exception as e:  # safetensors' SafetensorError, bad metadata, a state dict that does not fit
                 raise CheckpointError(f"{path}: not a readable flashsr checkpoint ({_reason(e)})") from None
-            window, trained = meta.get("range_window"), sensor_from_dict(meta["sensor"])
+            if "sensor" not in meta:
+                raise CheckpointError(f"{path}: no 'sensor' in its metadata (the sensor the model was trained "
+                                      "for); not a checkpoint written by flashsr train")
+            try:
+                trained = sensor_from_dict(meta["sensor"])
+            except (TypeError, ValueError) as e:
+                raise CheckpointError(f"{path}: bad 'sensor' in its metadata ({_reason(e)})") from None
+            window = meta.get("range_window")
             if sensor is not None:
                 check_trained_sensor(trained, get_sensor(sensor), str(path))
             return cls(model, sensor=sensor or trained, factor=meta.get("factor"),

@@ -5,6 +5,7 @@ or complete) left behind. Then the cases that do some work: failures during it (
 (exit 130) with the resume of the interrupted command."""
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -24,6 +25,17 @@ from flashsr.data.split import split_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 CHECKPOINT = REPO / "flashsr" / "weights" / "flash_tiny_sim.safetensors"
+
+
+@functools.lru_cache(maxsize=1)
+def _checkpoint_without_sensor() -> bytes:
+    """The bytes of the shipped checkpoint with the 'sensor' key taken out of its metadata."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save
+
+    with safe_open(str(CHECKPOINT), framework="pt") as f:
+        meta = {k: v for k, v in (f.metadata() or {}).items() if k != "sensor"}
+    return save(load_file(str(CHECKPOINT)), metadata=meta)
 
 
 def _cloud(seed: int, n: int = 2000, columns: int = 4, fov: tuple[float, float] = (-24, 2)) -> np.ndarray:
@@ -62,6 +74,7 @@ def workspace(tmp_path, monkeypatch) -> Path:
             _cloud(10 * drive + i).tofile(d / f"{i:06d}.bin")
     split_dataset(ws / "data", ws / "earlier_split", seed=0, fractions=(1 / 3, 1 / 3, 1 / 3))  # earlier results
     shutil.copyfile(CHECKPOINT, ws / "v.safetensors")
+    (ws / "nosensor.safetensors").write_bytes(_checkpoint_without_sensor())
     os.symlink("v.safetensors", ws / "link.safetensors")
     os.link(ws / "v.safetensors", ws / "hard.pt")
     monkeypatch.chdir(ws)
@@ -185,6 +198,7 @@ ROWS = [
         ("model-png", ["--model", "picture.png"], "--model picture.png"),
         ("model-untrained", ["--model", "tulip"], "no shipped weights"),
         ("model-sensor-mismatch", ["--model", "v.safetensors", "--sensor", "vlp16"], "trained for sensor"),
+        ("model-without-sensor", ["--model", "nosensor.safetensors"], "nosensor.safetensors: no 'sensor' in its metadata"),
         ("unknown-sensor", ["--sensor", "banana"], "unknown sensor"),
     ]],
     ("upsample-missing-input", ["upsample", "nope.bin", "-o", "u", "--model", "bilinear_skip"], 2, "nope.bin"),

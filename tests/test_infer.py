@@ -137,6 +137,23 @@ def test_from_checkpoint_safetensors(tmp_path):
     assert np.array_equal(up.upsample_image(x), ref.upsample_image(x))
 
 
+@pytest.mark.parametrize("sensor, needle", [(None, "no 'sensor'"), ({"name": "x"}, "'sensor' in its metadata")])
+def test_from_checkpoint_safetensors_without_a_sensor_names_the_file_and_key(tmp_path, sensor, needle):
+    """A flashsr checkpoint whose metadata lacks the sensor (or holds a broken one) is a CheckpointError naming
+    the file and the key, not a bare KeyError."""
+    from flashsr.infer import CheckpointError
+
+    checkpoint = pytest.importorskip("flashsr.train.checkpoint")
+    meta = {"model": "tulip_tiny", "model_kwargs": {}, "factor": 4}
+    if sensor is not None:
+        meta["sensor"] = sensor
+    path = tmp_path / "nosensor.safetensors"
+    checkpoint.save_weights(path, Upsampler.from_name("tulip_tiny", random_weights=True).model, meta)
+    with pytest.raises(CheckpointError) as error:
+        Upsampler.load(path)
+    assert str(path) in str(error.value) and needle in str(error.value)
+
+
 @pytest.mark.real
 def test_native_azimuth_resolution_gives_about_four_times_the_points(real_data):
     """At 1024 columns a KITTI ring has ~2 returns per pixel, so the cloud grows ~2.4x; with an image as wide as the
