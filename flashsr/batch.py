@@ -76,12 +76,19 @@ def plan_outputs(inputs: Sequence["str | Path"], outdir: "str | Path", suffix: s
 
 @dataclass
 class BatchReport:
-    """Outcome of :func:`upsample_files`: outputs written, finished outputs of an earlier run kept, and
-    ``(input, reason)`` for files that failed."""
+    """Outcome of :func:`upsample_files`: outputs written, finished outputs of an earlier run kept,
+    ``(input, reason)`` for files that failed, and how many of those were refused on reading (unreadable, or not
+    a scan of the run: nothing was computed for them; the others failed to write)."""
 
     written: list[Path] = field(default_factory=list)
     skipped: list[Path] = field(default_factory=list)
     failed: list[tuple[Path, str]] = field(default_factory=list)
+    unreadable: int = 0
+
+    @property
+    def refused(self) -> bool:
+        """Whether every failure was a scan refused on reading and nothing was written: a run that did no work."""
+        return bool(self.failed) and not self.written and self.unreadable == len(self.failed)
 
 
 def _read(src: Path, *, columns: int | None, sensor: Sensor, drop_beams: int | None, factor: int,
@@ -156,6 +163,7 @@ def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 
             try:
                 points, image, messages = future.result()
             except (ScanFileError, OSError) as e:
+                report.unreadable += 1
                 fail(src, str(e))
                 progress(1)
                 continue

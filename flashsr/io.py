@@ -155,10 +155,15 @@ _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("
               ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
 
 
-def _pick_xyzi(path: Path, names: list[str], table: np.ndarray) -> np.ndarray:
+def _check_xyz(path: Path, names: list[str]) -> None:
+    """Refuse (:class:`ScanFileError`) a header whose fields lack any of x, y, z."""
     missing = [c for c in "xyz" if c not in names]
     if missing:
         raise ScanFileError(path, f"fields {missing} missing (has {names})")
+
+
+def _pick_xyzi(path: Path, names: list[str], table: np.ndarray) -> np.ndarray:
+    _check_xyz(path, names)
     cols = [table[:, names.index(c)] for c in "xyz"]
     for inten in ("intensity", "reflectance", "reflectivity", "i"):
         if inten in names:
@@ -281,6 +286,7 @@ def _read_ply(path: Path) -> np.ndarray:
     if n == 0:
         raise ScanFileError(path, "PLY holds no vertices")
     names = [p[0] for p in props]
+    _check_xyz(path, names)  # before the body: a header without vertex properties has nothing to read
     if fmt == "ascii":
         rows = data[body_start:].decode("ascii").split("\n")[:n]
         try:

@@ -74,6 +74,15 @@ def workspace(tmp_path, monkeypatch) -> Path:
             _cloud(10 * drive + i).tofile(d / f"{i:06d}.bin")
     split_dataset(ws / "data", ws / "earlier_split", seed=0, fractions=(1 / 3, 1 / 3, 1 / 3))  # earlier results
     shutil.copyfile(CHECKPOINT, ws / "v.safetensors")
+    bad = ws / "bad"  # one broken scan per file: each refused on its own (upsample: exit 2, one line)
+    bad.mkdir()
+    (bad / "short.bin").write_bytes(b"\x00" * 10)
+    (bad / "empty.bin").write_bytes(b"")
+    np.full((2000, 4), np.nan, np.float32).tofile(bad / "nan.bin")
+    np.full((2000, 4), np.inf, np.float32).tofile(bad / "inf.bin")
+    _cloud(6, n=10).tofile(bad / "ten.bin")
+    (bad / "header.pcd").write_bytes(b"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4\nDATA ascii\n1 2 3\n")
+    (bad / "header.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nend_header\n")
     (ws / "nosensor.safetensors").write_bytes(_checkpoint_without_sensor())
     os.symlink("v.safetensors", ws / "link.safetensors")
     os.link(ws / "v.safetensors", ws / "hard.pt")
@@ -200,6 +209,20 @@ ROWS = [
         ("model-sensor-mismatch", ["--model", "v.safetensors", "--sensor", "vlp16"], "trained for sensor"),
         ("model-without-sensor", ["--model", "nosensor.safetensors"], "nosensor.safetensors: no 'sensor' in its metadata"),
         ("unknown-sensor", ["--sensor", "banana"], "unknown sensor"),
+    ]],
+    # one bad scan, refused before anything is written: its name and the cause, nothing about "the others"
+    *[(f"upsample-one-bad-scan-{name}", ["upsample", *files, "-o", "u", "--model", "bilinear_skip", *extra], 2,
+       needle) for name, files, extra, needle in [
+        ("wrong-size", ["bad/short.bin"], [], "bad/short.bin: size 10 bytes"),
+        ("empty", ["bad/empty.bin"], [], "bad/empty.bin: file is empty"),
+        ("all-nan", ["bad/nan.bin"], [], "bad/nan.bin: "),
+        ("all-inf", ["bad/inf.bin"], [], "bad/inf.bin: "),
+        ("ten-points", ["bad/ten.bin"], [], "bad/ten.bin: "),
+        ("pcd-header", ["bad/header.pcd"], [], "bad/header.pcd: "),
+        ("ply-header", ["bad/header.ply"], [], "bad/header.ply: "),
+        ("wrong-columns", ["five.bin"], [], "five.bin: "),
+        ("wrong-columns-given", ["scan.bin"], ["--columns", "5"], "scan.bin: "),
+        ("two-bad", ["bad/short.bin", "bad/empty.bin"], [], "none of the 2 scan(s)"),
     ]],
     ("upsample-missing-input", ["upsample", "nope.bin", "-o", "u", "--model", "bilinear_skip"], 2, "nope.bin"),
     ("upsample-over-input", ["upsample", "scan.bin", "-o", ".", "--model", "bilinear_skip"], 2,

@@ -2,9 +2,9 @@
 (Velodyne/Ouster ``.pcap``: one output per complete rotation, partial ones dropped and counted) or a ROS bag (a
 new bag with every message copied and the up-sampled clouds added on their own topic).
 
-Exit codes: 0 all written, 1 some inputs failed (listed on stdout, the rest processed), 2 refused before writing
-anything (an output would replace an input, bad options, a model or ``--drop-beams`` that does not fit), 130
-interrupted. Outputs are written atomically, so a rerun resumes: finished outputs are kept and skipped
+Exit codes: 0 all written, 1 some inputs failed (listed on stdout, the rest processed) or a write failed, 2
+refused before writing anything (an output would replace an input, bad options, a model or ``--drop-beams`` that
+does not fit, or every scan to do refused on reading: unreadable or not a scan of the run), 130 interrupted. Outputs are written atomically, so a rerun resumes: finished outputs are kept and skipped
 (``--overwrite`` redoes them, never over an input).
 """
 import argparse
@@ -14,10 +14,10 @@ import numpy as np
 
 from tqdm import tqdm
 
-from flashsr.batch import plan_outputs, upsample_files
+from flashsr.batch import BatchReport, plan_outputs, upsample_files
 from flashsr.commands._errors import (UsageError, WorkError, add_output_policy, apply_output_policy, check_at_least,
                                       check_columns, check_device, check_out_dir, first_line, load_capture,
-                                      load_sensor, load_upsampler)
+                                      load_sensor, load_upsampler, one_line)
 from flashsr.infer import SensorMismatch, Upsampler, target_sensor
 from flashsr.io import output_name, write_scan
 from flashsr.models.mc_dropout import dropout_layers
@@ -122,9 +122,23 @@ def _run_scans(args: argparse.Namespace) -> int:
     print(f"written {len(report.written)}, skipped {len(report.skipped)} existing, failed {len(report.failed)} "
           f"(in {Path(args.out)})")
     if report.failed:
-        raise WorkError(f"{len(report.failed)} of {len(pairs) - len(report.skipped)} scan(s) failed (listed above); "
-                        "the others were written")
+        raise _failure(report, len(pairs) - len(report.skipped))
     return 0
+
+
+def _failure(report: BatchReport, tried: int) -> Exception:
+    """The error of a run with failed scans (``tried``: the scans it had to do). Every one refused on reading
+    and nothing written (:attr:`BatchReport.refused`) is a mistake in the input, refused before any work
+    (:class:`UsageError`, exit 2): the file and its cause, or for several the count and the first; otherwise the
+    work failed (:class:`WorkError`, exit 1)."""
+    first = one_line(report.failed[0][1])
+    if report.refused:
+        if len(report.failed) == 1:
+            return UsageError(first)
+        return UsageError(f"none of the {tried} scan(s) could be read (listed above), nothing was written; the "
+                          f"first: {first}")
+    done = "the others were written" if report.written else "nothing was written"
+    return WorkError(f"{len(report.failed)} of {tried} scan(s) failed (listed above); {done}")
 
 
 def _target(upsampler: Upsampler, source: Sensor, args: argparse.Namespace) -> Sensor:
