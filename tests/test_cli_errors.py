@@ -305,6 +305,27 @@ def test_bad_command_line(workspace, capsys, argv, code, needle):
     assert snapshot(workspace) == before  # inputs untouched, nothing written (no partial or temporary files)
 
 
+def test_upsample_into_a_read_only_folder_is_refused_before_any_work(workspace, capsys, monkeypatch):
+    """-o an existing folder this user cannot write: exit 2 and one line naming it, before the model runs (not a
+    'cannot write' per scan after computing them all). Root ignores permission bits, so there ``os.access`` is
+    made to answer for the folder as the bits (0o555) say it would for any other user."""
+    ro = workspace / "readonly"
+    ro.mkdir()
+    ro.chmod(0o555)
+    if os.access(ro, os.W_OK):  # running as root: the check sees what a normal user would
+        real_access = os.access
+        monkeypatch.setattr(os, "access", lambda path, mode, **kw: (
+            not mode & os.W_OK if Path(path).resolve() == ro.resolve() else real_access(path, mode, **kw)))
+    try:
+        before = snapshot(workspace)
+        rc, out, err = run_cli(["upsample", "scan.bin", "-o", "readonly", "--model", "bilinear_skip",
+                                 "--drop-beams", "4"], capsys)
+        assert rc == 2 and err.splitlines() == ["error: --out readonly: is not writable"], (rc, out, err)
+        assert snapshot(workspace) == before
+    finally:
+        ro.chmod(0o755)
+
+
 def test_prepare_corrupt_scans_fail_the_work(workspace, capsys):
     """Exit 1 when scans fail during the work: the others are written, one stderr line points at the report."""
     (workspace / "data" / "drive1" / "000001.bin").write_bytes(b"\x00" * 10)

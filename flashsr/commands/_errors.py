@@ -72,10 +72,20 @@ def check_input(path: Path, *, folder: bool) -> None:
 
 
 def check_out_dir(out: Path) -> None:
-    """Refuse an ``--out`` folder that exists as a file, lies under a file or in a folder this user cannot write."""
+    """Refuse an ``--out`` folder that exists as a file or as a folder this user cannot write, or that lies under
+    a file or in a folder this user cannot write."""
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a folder")
+    if out.is_dir():
+        if not _writable(out):
+            raise UsageError(f"--out {out}: is not writable")
+        return
     _check_parents("--out", out)
+
+
+def _writable(folder: Path) -> bool:
+    """Whether this user can create files in ``folder`` (write and search permission)."""
+    return os.access(folder, os.W_OK | os.X_OK)
 
 
 def _check_parents(option: str, out: Path) -> None:
@@ -84,7 +94,7 @@ def _check_parents(option: str, out: Path) -> None:
         if parent.exists():
             if not parent.is_dir():
                 raise UsageError(f"{option} {out}: {parent} is not a folder")
-            if not os.access(parent, os.W_OK | os.X_OK):
+            if not _writable(parent):
                 raise UsageError(f"{option} {out}: {parent} is not writable")
             break
 
