@@ -154,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
     from flashsr.metrics import DEFAULT_BINS, aggregate
     from flashsr.sensors import get_sensor
     from flashsr.train.config import SimulateConfig, load_config
-    from flashsr.train.loop import TrainingError, simulate_data, train
+    from flashsr.train.loop import RunRefused, TrainingError, simulate_data, train
 
     check_out_dir(args.out)
     try:
@@ -175,6 +175,8 @@ def run(args: argparse.Namespace) -> int:
             train(cfg, resume=(out / "last.safetensors").is_file())
         except TrainingError as e:
             raise WorkError(f"{variant} seed {seed}: {e}") from None
+        except RunRefused as e:  # e.g. a batch larger than the training frames: the run did not start
+            raise UsageError(f"{variant} seed {seed}: {e}") from None
     data = study.data
     if data is None:
         data = args.out / "eval_data"

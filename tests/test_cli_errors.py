@@ -83,6 +83,8 @@ def workspace(tmp_path, monkeypatch) -> Path:
     _cloud(6, n=10).tofile(bad / "ten.bin")
     (bad / "header.pcd").write_bytes(b"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4\nDATA ascii\n1 2 3\n")
     (bad / "header.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nend_header\n")
+    (ws / "earlier_run").mkdir()  # a training run's folder
+    shutil.copyfile(CHECKPOINT, ws / "earlier_run" / "last.safetensors")
     (ws / "nosensor.safetensors").write_bytes(_checkpoint_without_sensor())
     os.symlink("v.safetensors", ws / "link.safetensors")
     os.link(ws / "v.safetensors", ws / "hard.pt")
@@ -267,6 +269,15 @@ ROWS = [
      "train.device"),
     ("train-device-no-cuda", ["train", "--config", "flash_tiny_sim", f"train.device={NO_CUDA}",
                               "train.out_dir=t"], 2, NO_CUDA),
+    ("train-batch-over-frames", ["train", "--config", "flash_tiny_sim", "data.root=data", "data.simulate=null",
+                                 "data.split=[0.34,0.33,0.33]", "train.out_dir=t"], 2,
+     "2 training frame(s) make no batch of data.batch_size=8"),
+    ("train-resume-without-run", ["train", "--config", "flash_tiny_sim", "--resume", "train.out_dir=t"], 2,
+     "--resume: t holds no last.safetensors"),
+    ("train-resume-empty-folder", ["train", "--config", "flash_tiny_sim", "--resume", "train.out_dir=empty"], 2,
+     "--resume: empty holds no last.safetensors"),
+    ("train-over-earlier-run", ["train", "--config", "flash_tiny_sim", "train.out_dir=earlier_run"], 2,
+     "earlier_run already holds a run; pass --resume"),
     # simulate
     ("simulate-set-type", SIMULATE + ["--set", "street_width_m=abc"], 2, "street_width_m must be float"),
     ("simulate-set-tuple", SIMULATE + ["--set", "setback_m=[1,x]"], 2, "setback_m must be tuple"),

@@ -48,6 +48,20 @@ def check_disjoint(splits: dict[str, list[Path]]) -> None:
             seen[g] = name
 
 
+def plan_split(root: "str | Path", seed: int = 0, fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
+               ) -> tuple[dict[str, list[str]], dict[str, list[Path]]]:
+    """The split :func:`split_dataset` writes, computed without writing anything: ``(groups, files)`` per split
+    name. ``ValueError`` for no scans, too few drives or bad fractions."""
+    root = Path(root)
+    files = find_scans(root)
+    if not files:
+        raise ValueError(f"{root}: no scan files found")
+    groups = split_groups([group_of(f) for f in files], fractions, seed)
+    lists = {name: [f for f in files if group_of(f) in set(groups[name])] for name in SPLITS}
+    check_disjoint(lists)
+    return groups, lists
+
+
 def split_dataset(root: "str | Path", out_dir: "str | Path", seed: int = 0,
                   fractions: tuple[float, float, float] = (0.8, 0.1, 0.1), *,
                   overwrite: bool = True) -> dict[str, list[str]]:
@@ -59,12 +73,7 @@ def split_dataset(root: "str | Path", out_dir: "str | Path", seed: int = 0,
     passes its ``--overwrite``; the training loop re-writes its own split on resume).
     """
     root = Path(root)
-    files = find_scans(root)
-    if not files:
-        raise ValueError(f"{root}: no scan files found")
-    groups = split_groups([group_of(f) for f in files], fractions, seed)
-    lists = {name: [f for f in files if group_of(f) in set(groups[name])] for name in SPLITS}
-    check_disjoint(lists)
+    groups, lists = plan_split(root, seed, fractions)
     out_dir = Path(out_dir)
     meta = {"root": str(root.resolve()), "seed": seed, "fractions": list(fractions), "groups": groups,
             "frames": {k: len(v) for k, v in lists.items()}}

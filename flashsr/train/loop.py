@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 import flashsr
 from flashsr.data import Augment, RangePairDataset, read_split, split_dataset
+from flashsr.data.split import plan_split
 from flashsr.errors import UsageError, WorkError
 from flashsr.io import write_text_atomic
 from flashsr.metrics import UndefinedMetricWarning, aggregate, evaluate_frame
@@ -54,6 +55,11 @@ class TrainingError(WorkError, RuntimeError):
     """A run that cannot start, or had to stop; the message says why and what to do."""
 
 
+class RunRefused(UsageError, ValueError):
+    """A run refused before it started, nothing written (exit 2): ``--resume`` without a run, an ``out_dir`` that
+    holds another run, a batch larger than the training frames; the message says why and what to do."""
+
+
 # --- set-up checks -------------------------------------------------------------------------------------------------
 
 def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -63,8 +69,51 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def check_run(cfg: Config, resume: bool) -> None:
+    """Refuse (:class:`RunRefused`, before anything is written) to overwrite a run, to resume none, or to resume
+    a different one."""
+    out = Path(cfg.train.out_dir)
+    has_run = (out / f"last{ckpt.WEIGHTS}").is_file()
+    if resume and not has_run:
+        raise RunRefused(f"--resume: {out} holds no last{ckpt.WEIGHTS} to resume from; leave out --resume to start "
+                         "a run there")
+    if has_run and not resume:
+        raise RunRefused(f"{out} already holds a run; pass --resume to continue it or set train.out_dir")
+    if resume:
+        saved = _flat(config_to_dict(load_config(out / "config.yaml")))
+        now = _flat(config_to_dict(cfg))
+        diff = [k for k in sorted((saved.keys() | now.keys()) - RESUME_FREE_KEYS) if saved.get(k) != now.get(k)]
+        if diff:
+            raise RunRefused(f"--resume: the config differs from {out}/config.yaml in "
+                             + ", ".join(f"{k} ({saved.get(k)!r} -> {now.get(k)!r})" for k in diff))
+
+
+def check_batch(cfg: DataConfig, n_train: int, world: int) -> None:
+    """Refuse (:class:`RunRefused`) ``n_train`` training frames that make no batch of ``cfg.batch_size`` on each
+    of ``world`` processes (the sampler drops the incomplete last batch)."""
+    if n_train // world < cfg.batch_size:
+        raise RunRefused(f"{n_train} training frame(s) make no batch of data.batch_size={cfg.batch_size} on each "
+                         f"of {world} process(es); lower data.batch_size or add frames")
+
+
+def planned_train_frames(cfg: DataConfig) -> int | None:
+    """How many training frames the run will have, known before anything is written (split lists given, or a
+    ``data.root`` that exists: its split computed in memory); None when the data is still to be simulated or
+    cannot be split (:func:`split_files` reports that)."""
+    try:
+        if cfg.train_list is not None:
+            return len(read_split(cfg.train_list, cfg.root))
+        if Path(cfg.root).is_dir():
+            return len(plan_split(cfg.root, cfg.split_seed, cfg.split)[1]["train"])
+    except (OSError, ValueError):
+        return None
+    return None
+
+
 def check_out_dir(cfg: Config, resume: bool) -> Path:
-    """Create ``train.out_dir`` and prove it writable; refuse to overwrite a run, or to resume a different one."""
+    """Refuse a run that must not start (:func:`check_run`), then create ``train.out_dir`` and prove it
+    writable."""
+    check_run(cfg, resume)
     out = Path(cfg.train.out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -73,18 +122,6 @@ def check_out_dir(cfg: Config, resume: bool) -> Path:
         probe.unlink()
     except OSError as e:
         raise TrainingError(f"output directory {out} is not writable ({e}); set train.out_dir") from None
-    has_run = (out / f"last{ckpt.WEIGHTS}").is_file()
-    if resume and not has_run:
-        raise TrainingError(f"--resume: {out} holds no last{ckpt.WEIGHTS} to resume from")
-    if has_run and not resume:
-        raise TrainingError(f"{out} already holds a run; pass --resume to continue it or set train.out_dir")
-    if resume:
-        saved = _flat(config_to_dict(load_config(out / "config.yaml")))
-        now = _flat(config_to_dict(cfg))
-        diff = [k for k in sorted((saved.keys() | now.keys()) - RESUME_FREE_KEYS) if saved.get(k) != now.get(k)]
-        if diff:
-            raise TrainingError(f"--resume: the config differs from {out}/config.yaml in "
-                                + ", ".join(f"{k} ({saved.get(k)!r} -> {now.get(k)!r})" for k in diff))
     return out
 
 
@@ -162,10 +199,8 @@ def build_data(cfg: Config, out: Path, info: DistInfo) -> tuple[DataLoader, Data
                                  seed=cfg.train.seed, drop_last=True)
     # Workers are not persistent: each epoch's workers get the dataset with the current epoch (set_epoch).
     loader = dict(num_workers=d.workers, pin_memory=info.device.type == "cuda")
+    check_batch(d, len(train_files), info.world)  # data simulated by this run: only known now
     train = DataLoader(train_ds, batch_size=d.batch_size, sampler=sampler, drop_last=True, **loader)
-    if len(train) == 0:
-        raise TrainingError(f"{len(train_files)} training frame(s) make no batch of data.batch_size="
-                            f"{d.batch_size} on each of {info.world} process(es)")
     return train, DataLoader(val_ds, batch_size=d.batch_size, **loader), sampler
 
 
@@ -298,6 +333,8 @@ def train(cfg: Config, resume: bool = False) -> dict[str, Any]:
 
 def _train(cfg: Config, resume: bool, info: DistInfo) -> dict[str, Any]:
     t, main, dev = cfg.train, info.is_main, info.device
+    if (n_train := planned_train_frames(cfg.data)) is not None:  # every rank: refused together, before any write
+        check_batch(cfg.data, n_train, info.world)
     out = check_out_dir(cfg, resume) if main else Path(t.out_dir)
     torch.manual_seed(t.seed)
     try:

@@ -16,7 +16,7 @@ from flashsr.sensors import get_sensor
 from flashsr.train import loop
 from flashsr.train.checkpoint import load_model, read_meta
 from flashsr.train.config import config_from_dict, config_to_dict, load_config
-from flashsr.train.loop import TrainingError, loss_fn, param_groups, train
+from flashsr.train.loop import RunRefused, TrainingError, loss_fn, param_groups, train
 from flashsr.train.schedule import learning_rate
 
 from conftest import TINY_SENSOR, tiny_config
@@ -84,10 +84,10 @@ def test_metrics_log_has_per_step_lr_and_validation(finished_run):
 
 def test_refuses_to_overwrite_or_resume_another_config(finished_run):
     cfg, _ = finished_run
-    with pytest.raises(TrainingError, match="already holds a run; pass --resume"):
+    with pytest.raises(RunRefused, match="already holds a run; pass --resume"):
         train(cfg)
     other = config_from_dict(yaml.safe_load((Path(cfg.train.out_dir) / "config.yaml").read_text()), ["optim.lr=0.5"])
-    with pytest.raises(TrainingError, match=r"config differs .* optim.lr \(0.001 -> 0.5\)"):
+    with pytest.raises(RunRefused, match=r"config differs .* optim.lr \(0.001 -> 0.5\)"):
         train(other, resume=True)
 
 
