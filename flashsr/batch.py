@@ -9,7 +9,8 @@ Safety rules (checked by :func:`plan_outputs` before anything is written):
 
 Resume: outputs are written atomically (complete or absent), so an existing output is a finished one;
 :func:`upsample_files` skips it unless ``overwrite`` (which redoes it, never over an input). An interrupted run,
-rerun, does only what is left.
+rerun, does only what is left, and first removes the temporary files that a killed write (SIGKILL) left beside
+the outputs it is about to write (:func:`flashsr.io.stale_temps`: the atomic writer's own names only).
 
 Folders are walked with :func:`flashsr.data.layouts.find_scans` (KITTI raw/odometry layouts included) and their
 relative structure is mirrored under ``outdir``; a file given directly goes to ``outdir/<name>``.
@@ -28,7 +29,7 @@ import numpy as np
 
 from flashsr.data.layouts import find_scans
 from flashsr.infer import Upsampler, check_scan, low_res_input, merge_points
-from flashsr.io import ScanFileError, output_name, read_scan, write_scan
+from flashsr.io import ScanFileError, output_name, read_scan, stale_temps, write_scan
 from flashsr.parallel import lookahead, prefetch, worker_pool
 from flashsr.sensors import Sensor
 
@@ -127,6 +128,9 @@ def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 
     sensor = upsampler.checked_sensor(sensor, drop_beams=drop_beams, mc_samples=mc_samples, with_std=with_std)
     report = BatchReport(skipped=[dst for _, dst in pairs if not overwrite and dst.exists()])
     pairs = [(src, dst) for src, dst in pairs if overwrite or not dst.exists()]
+    for temp in stale_temps(dst for _, dst in pairs):  # left by a killed run beside the outputs written now
+        temp.unlink(missing_ok=True)
+        on_message(f"removed {temp}: the temporary file of a write that was killed")
     geometry = dict(sensor=sensor, factor=upsampler.factor, offset=upsampler.offset)
     progress = on_progress or (lambda n: None)
 

@@ -17,7 +17,7 @@ import tempfile
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Literal
+from typing import Iterable, Iterator, Literal
 
 import numpy as np
 
@@ -347,6 +347,31 @@ def _write_las(f, points: np.ndarray, names: list[str], compress: bool) -> None:
 
 # --- writing -----------------------------------------------------------------------------------------------------
 
+#: :func:`atomic_write`'s temporary file for ``path``: ``.<name>.`` + :func:`tempfile.mkstemp`'s random part (8 of
+#: ``[a-z0-9_]``, ``tempfile._RandomNameSequence``) + ``.tmp``, beside ``path``.
+_TEMP_NAME = re.compile(r"\.(?P<name>.+)\.[a-z0-9_]{8}\.tmp")
+
+
+def stale_temps(paths: Iterable["str | Path"]) -> list[Path]:
+    """The temporary files :func:`atomic_write` left beside any of ``paths`` when it was killed before its rename
+    (SIGKILL, power loss; an exception removes its own): regular hidden files named ``.<name>.<8 random>.tmp``
+    after one of ``paths``, nothing else. Each folder is listed once."""
+    wanted: dict[Path, set[str]] = {}
+    for path in map(Path, paths):
+        wanted.setdefault(path.parent, set()).add(path.name)
+    found = []
+    for folder, names in wanted.items():
+        try:
+            entries = list(os.scandir(folder))
+        except OSError:  # not there yet: nothing was left in it
+            continue
+        for entry in entries:
+            match = _TEMP_NAME.fullmatch(entry.name)
+            if match and match["name"] in names and entry.is_file(follow_symlinks=False):
+                found.append(folder / entry.name)
+    return found
+
+
 @contextmanager
 def atomic_write(path: "str | Path", *, overwrite: bool = False) -> Iterator:
     """Open a temporary file next to ``path`` for binary writing; rename it onto ``path`` only on success.
@@ -358,7 +383,7 @@ def atomic_write(path: "str | Path", *, overwrite: bool = False) -> Iterator:
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path}: exists; refusing to overwrite")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")  # see _TEMP_NAME
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the permissions open() would

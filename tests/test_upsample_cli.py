@@ -97,3 +97,26 @@ def test_an_untrained_learned_model_is_refused_and_not_checkpoints_say_why(scans
         err = capsys.readouterr().err
         assert str(bad) in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "o").exists()
+
+
+def test_rerun_removes_the_temporary_files_a_killed_write_left(scans, tmp_path, capsys):
+    """A write killed by SIGKILL leaves its hidden temporary file (``.<name>.<8 random>.tmp``, the atomic
+    writer's own pattern) beside the output it never finished; the rerun that writes that output removes it, and
+    nothing else: other hidden files, another output's temp file, a look-alike with another random part."""
+    out = tmp_path / "out"
+    folder = out / DRIVE
+    folder.mkdir(parents=True)
+    stale = folder / ".kitti_raw_seqA_0000000000.bin.k3_x9q2z.tmp"
+    stale.write_bytes(b"half a scan")
+    keep = [folder / ".kitti_raw_seqA_0000000000.bin.notes.tmp",  # not 8 characters
+            folder / ".kitti_raw_seqA_0000000000.bin.ABCDEFGH.tmp",  # mkstemp never uses capitals
+            folder / ".kitti_raw_seqA_0000000000.bin.k3_x9q2z.tmp.bak",
+            folder / ".something_else.bin.k3_x9q2z.tmp",  # another output's, not written by this run
+            folder / "kitti_raw_seqA_0000000000.bin.k3_x9q2z.tmp"]  # not hidden
+    for path in keep:
+        path.write_bytes(b"not flashsr's to remove")
+    good = scans / DRIVE
+    rc = main(["upsample", str(good), "-o", str(folder), "--model", "bicubic", "--drop-beams", "4"])
+    assert rc == 0, capsys.readouterr()
+    assert not stale.exists() and (folder / "kitti_raw_seqA_0000000000.bin").is_file()
+    assert all(path.read_bytes() == b"not flashsr's to remove" for path in keep)
