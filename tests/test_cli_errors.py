@@ -5,6 +5,7 @@ or complete) left behind. Then the cases that do some work: failures during it (
 (exit 130) with the resume of the interrupted command."""
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -24,6 +25,17 @@ from flashsr.data.split import split_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 CHECKPOINT = REPO / "flashsr" / "weights" / "flash_tiny_sim.safetensors"
+
+
+@functools.lru_cache(maxsize=1)
+def _checkpoint_without_sensor() -> bytes:
+    """The bytes of the shipped checkpoint with the 'sensor' key taken out of its metadata."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save
+
+    with safe_open(str(CHECKPOINT), framework="pt") as f:
+        meta = {k: v for k, v in (f.metadata() or {}).items() if k != "sensor"}
+    return save(load_file(str(CHECKPOINT)), metadata=meta)
 
 
 def _cloud(seed: int, n: int = 2000, columns: int = 4, fov: tuple[float, float] = (-24, 2)) -> np.ndarray:
@@ -62,6 +74,18 @@ def workspace(tmp_path, monkeypatch) -> Path:
             _cloud(10 * drive + i).tofile(d / f"{i:06d}.bin")
     split_dataset(ws / "data", ws / "earlier_split", seed=0, fractions=(1 / 3, 1 / 3, 1 / 3))  # earlier results
     shutil.copyfile(CHECKPOINT, ws / "v.safetensors")
+    bad = ws / "bad"  # one broken scan per file: each refused on its own (upsample: exit 2, one line)
+    bad.mkdir()
+    (bad / "short.bin").write_bytes(b"\x00" * 10)
+    (bad / "empty.bin").write_bytes(b"")
+    np.full((2000, 4), np.nan, np.float32).tofile(bad / "nan.bin")
+    np.full((2000, 4), np.inf, np.float32).tofile(bad / "inf.bin")
+    _cloud(6, n=10).tofile(bad / "ten.bin")
+    (bad / "header.pcd").write_bytes(b"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4\nDATA ascii\n1 2 3\n")
+    (bad / "header.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nend_header\n")
+    (ws / "earlier_run").mkdir()  # a training run's folder
+    shutil.copyfile(CHECKPOINT, ws / "earlier_run" / "last.safetensors")
+    (ws / "nosensor.safetensors").write_bytes(_checkpoint_without_sensor())
     os.symlink("v.safetensors", ws / "link.safetensors")
     os.link(ws / "v.safetensors", ws / "hard.pt")
     monkeypatch.chdir(ws)
@@ -185,7 +209,22 @@ ROWS = [
         ("model-png", ["--model", "picture.png"], "--model picture.png"),
         ("model-untrained", ["--model", "tulip"], "no shipped weights"),
         ("model-sensor-mismatch", ["--model", "v.safetensors", "--sensor", "vlp16"], "trained for sensor"),
+        ("model-without-sensor", ["--model", "nosensor.safetensors"], "nosensor.safetensors: no 'sensor' in its metadata"),
         ("unknown-sensor", ["--sensor", "banana"], "unknown sensor"),
+    ]],
+    # one bad scan, refused before anything is written: its name and the cause, nothing about "the others"
+    *[(f"upsample-one-bad-scan-{name}", ["upsample", *files, "-o", "u", "--model", "bilinear_skip", *extra], 2,
+       needle) for name, files, extra, needle in [
+        ("wrong-size", ["bad/short.bin"], [], "bad/short.bin: size 10 bytes"),
+        ("empty", ["bad/empty.bin"], [], "bad/empty.bin: file is empty"),
+        ("all-nan", ["bad/nan.bin"], [], "bad/nan.bin: "),
+        ("all-inf", ["bad/inf.bin"], [], "bad/inf.bin: "),
+        ("ten-points", ["bad/ten.bin"], [], "bad/ten.bin: "),
+        ("pcd-header", ["bad/header.pcd"], [], "bad/header.pcd: "),
+        ("ply-header", ["bad/header.ply"], [], "bad/header.ply: "),
+        ("wrong-columns", ["five.bin"], [], "five.bin: "),
+        ("wrong-columns-given", ["scan.bin"], ["--columns", "5"], "scan.bin: "),
+        ("two-bad", ["bad/short.bin", "bad/empty.bin"], [], "none of the 2 scan(s)"),
     ]],
     ("upsample-missing-input", ["upsample", "nope.bin", "-o", "u", "--model", "bilinear_skip"], 2, "nope.bin"),
     ("upsample-over-input", ["upsample", "scan.bin", "-o", ".", "--model", "bilinear_skip"], 2,
@@ -230,6 +269,15 @@ ROWS = [
      "train.device"),
     ("train-device-no-cuda", ["train", "--config", "flash_tiny_sim", f"train.device={NO_CUDA}",
                               "train.out_dir=t"], 2, NO_CUDA),
+    ("train-batch-over-frames", ["train", "--config", "flash_tiny_sim", "data.root=data", "data.simulate=null",
+                                 "data.split=[0.34,0.33,0.33]", "train.out_dir=t"], 2,
+     "2 training frame(s) make no batch of data.batch_size=8"),
+    ("train-resume-without-run", ["train", "--config", "flash_tiny_sim", "--resume", "train.out_dir=t"], 2,
+     "--resume: t holds no last.safetensors"),
+    ("train-resume-empty-folder", ["train", "--config", "flash_tiny_sim", "--resume", "train.out_dir=empty"], 2,
+     "--resume: empty holds no last.safetensors"),
+    ("train-over-earlier-run", ["train", "--config", "flash_tiny_sim", "train.out_dir=earlier_run"], 2,
+     "earlier_run already holds a run; pass --resume"),
     # simulate
     ("simulate-set-type", SIMULATE + ["--set", "street_width_m=abc"], 2, "street_width_m must be float"),
     ("simulate-set-tuple", SIMULATE + ["--set", "setback_m=[1,x]"], 2, "setback_m must be tuple"),
@@ -266,6 +314,27 @@ def test_bad_command_line(workspace, capsys, argv, code, needle):
     assert len(lines) == 1, err
     assert lines[0].startswith("error: ") and needle in lines[0], lines[0]
     assert snapshot(workspace) == before  # inputs untouched, nothing written (no partial or temporary files)
+
+
+def test_upsample_into_a_read_only_folder_is_refused_before_any_work(workspace, capsys, monkeypatch):
+    """-o an existing folder this user cannot write: exit 2 and one line naming it, before the model runs (not a
+    'cannot write' per scan after computing them all). Root ignores permission bits, so there ``os.access`` is
+    made to answer for the folder as the bits (0o555) say it would for any other user."""
+    ro = workspace / "readonly"
+    ro.mkdir()
+    ro.chmod(0o555)
+    if os.access(ro, os.W_OK):  # running as root: the check sees what a normal user would
+        real_access = os.access
+        monkeypatch.setattr(os, "access", lambda path, mode, **kw: (
+            not mode & os.W_OK if Path(path).resolve() == ro.resolve() else real_access(path, mode, **kw)))
+    try:
+        before = snapshot(workspace)
+        rc, out, err = run_cli(["upsample", "scan.bin", "-o", "readonly", "--model", "bilinear_skip",
+                                 "--drop-beams", "4"], capsys)
+        assert rc == 2 and err.splitlines() == ["error: --out readonly: is not writable"], (rc, out, err)
+        assert snapshot(workspace) == before
+    finally:
+        ro.chmod(0o755)
 
 
 def test_prepare_corrupt_scans_fail_the_work(workspace, capsys):
