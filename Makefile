@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed
 # the newest release of every dependency (no constraints), in a venv of its own
 LATEST := .venv-latest
 
-.PHONY: demo test test-latest venv clean bench constraints
+.PHONY: demo test test-latest latest-venv venv clean bench constraints
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -26,12 +26,16 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 # the suite against the newest releases (torch stays $(TORCH)): a release that breaks us shows the day it appears
-test-latest:
+latest-venv:
 	test -x $(LATEST)/bin/python || $(PYTHON) -m venv $(LATEST)
 	$(LATEST)/bin/python -m pip install -q --upgrade pip
+	echo "$(TORCH)" > $(LATEST)/torch-constraint.txt
 	$(LATEST)/bin/python -m pip install -q "$(TORCH)"
-	$(LATEST)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -e ".[$(EXTRAS)]"
+	$(LATEST)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -c $(LATEST)/torch-constraint.txt \
+		-e ".[$(EXTRAS)]"
 	$(LATEST)/bin/python -m pip list --format=freeze | grep -i -E "^(hypothesis|numpy|scipy|rosbags|ouster-sdk|kiss-icp)=" || true
+
+test-latest: latest-venv
 	$(LATEST)/bin/python -m pytest -q -p no:cacheprovider
 
 # rewrite constraints.txt from the tested .venv

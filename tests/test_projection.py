@@ -154,7 +154,7 @@ def test_bad_inputs():
         project(np.ones((3, 3)), TULIP, order="first")
 
 
-finite = st.floats(-80, 80, allow_nan=False, width=32)
+finite = st.floats(-80, 80, allow_nan=False, allow_subnormal=False, width=32)  # no 1e-45 m points
 
 
 @settings(max_examples=40, deadline=None)
