@@ -10,7 +10,6 @@ import pytest
 import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag1 import Writer as Ros1Writer
-from rosbags.rosbag2 import Writer as Ros2Writer
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial import cKDTree
 
@@ -191,7 +190,7 @@ def _write_bag(fmt: str, path: Path, messages: dict[str, list]) -> Path:
         conns = {t: writer._channel(t, typ, store.generate_msgdef(typ, ros_version=2)[0], "")
                  for t, typ in topics.items()}
     else:
-        writer = Ros1Writer(path) if fmt == "ros1" else Ros2Writer(path)
+        writer = Ros1Writer(path) if fmt == "ros1" else rb._ros2_writer(path)
         writer.open()
         conns = {t: writer.add_connection(t, typ, typestore=store) for t, typ in topics.items()}
     write = writer.write
@@ -361,6 +360,19 @@ def test_out_topic_option_and_clash(tmp_path: Path):
     assert rb.list_topics(tmp_path / "a.bag")["/dense"] == rb.POINTCLOUD2
     with pytest.raises(rb.BagError, match="output topic '/chatter' exists"):
         rb.write_upsampled_bag(src, tmp_path / "b.bag", "/points", lambda c: c.points, out_topic="/chatter")
+
+
+def test_definitions_and_qos_of_every_rosbags_version():
+    """rosbags 0.9 gives a connection's definition and QoS as text; 0.10 and later as a MessageDefinition (format,
+    data) and a list of Qos: both come out as the text a bag stores."""
+    from types import SimpleNamespace
+
+    text = "std_msgs/Header header\n"
+    assert rb._msgdef_text(SimpleNamespace(msgdef=text)) == text
+    assert rb._msgdef_text(SimpleNamespace(msgdef=SimpleNamespace(format=1, data=text))) == text
+    assert rb._msgdef_text(SimpleNamespace(msgdef=None)) == ""
+    assert rb._qos_text("- history: 1\n  depth: 10") == "- history: 1\n  depth: 10"
+    assert rb._qos_text([]) == ""
 
 
 # --- CLI and LAS --------------------------------------------------------------------------------------------------

@@ -38,11 +38,15 @@ two lasers, unorganised) is read as points like any other, but flashsr has no be
 up-sample; :func:`beam_layout_known` says so and ``flashsr upsample`` then refuses it unless ``--sensor FILE.yaml``
 describes the high-res layout to project onto. There is no silent fallback (a guessed layout gives wrong points).
 
+rosbags versions: every one from 0.9.23 (ouster-sdk 1.0's pin) to 0.11 reads and writes the same bags; where their
+interfaces differ the feature is detected, not the version ("rosbags 0.9 to 0.11" below).
+
 Problems raise :class:`BagError` (a ``ValueError``) naming the bag and the problem: no such topic (the topics are
 listed), an ambiguous topic, a truncated or corrupt bag, a PointCloud2 without x/y/z, an unsupported message type.
 """
 from __future__ import annotations
 
+import inspect
 import os
 import shutil
 import sqlite3
@@ -148,6 +152,35 @@ def bag_format(path: "str | Path") -> BagFormat:
         if f.read(13) != b"#ROSBAG V2.0\n":
             raise BagError(root, "not a ROS 1 bag (no '#ROSBAG V2.0' signature)")
     return "ros1"
+
+
+# --- rosbags 0.9 to 0.11 -------------------------------------------------------------------------------------------
+# ouster-sdk pins rosbags 0.9.23; without it pip installs the newest. Where the two differ, the feature is detected
+# (not the version string): 0.10 made a connection's definition a MessageDefinition (format, data) and its ROS 2 QoS
+# a list of Qos (0.9: both text), and its ROS 2 writer asks for the metadata version it writes.
+
+def _msgdef_text(conn) -> str:
+    """The message definition of connection ``conn`` as the text a bag stores (``""`` when the bag has none)."""
+    return getattr(conn.msgdef, "data", conn.msgdef) or ""
+
+
+def _qos_text(qos) -> str:
+    """Offered QoS profiles (text, or rosbags >= 0.10's list of ``Qos``) as rosbag2 metadata version 8 text."""
+    if isinstance(qos, str):
+        return qos
+    if not qos:
+        return ""
+    from rosbags.rosbag2.metadata import dump_qos_v8
+
+    return dump_qos_v8(list(qos))
+
+
+def _ros2_writer(path: Path) -> Ros2Writer:
+    """rosbags' sqlite3 ROS 2 writer for ``path``, writing metadata version 8 (what rosbag2 since Humble reads):
+    rosbags >= 0.10 is told the version, 0.9 writes 8 and takes no such argument."""
+    if "version" in inspect.signature(Ros2Writer).parameters:
+        return Ros2Writer(path, version=8)
+    return Ros2Writer(path)
 
 
 def _typestore():
@@ -451,9 +484,10 @@ class _Ros1Out(_RosbagsOut):
 
     def copy(self, conn: Connection) -> Connection:
         ext = conn.ext if isinstance(conn.ext, ConnectionExtRosbag1) else ConnectionExtRosbag1(None, None)
-        key = (conn.topic, conn.msgtype, conn.msgdef, conn.digest, ext)
+        msgdef = _msgdef_text(conn)
+        key = (conn.topic, conn.msgtype, msgdef, conn.digest, ext)
         if key not in self.added:  # rosbags refuses a second identical connection; share the first
-            self.added[key] = self.writer.add_connection(conn.topic, conn.msgtype, msgdef=conn.msgdef,
+            self.added[key] = self.writer.add_connection(conn.topic, conn.msgtype, msgdef=msgdef,
                                                          md5sum=conn.digest, callerid=ext.callerid,
                                                          latching=ext.latching)
         return self.added[key]
@@ -462,11 +496,23 @@ class _Ros1Out(_RosbagsOut):
         return bytes(self.store.serialize_ros1(msg, POINTCLOUD2))
 
 
+def _ros2_definition(store, conn: Connection) -> tuple[str, str]:
+    """The ROS 2 message definition and type hash of ``conn``: the bag's, or for bags before Iron (which carry
+    none) the type store's, so that the copy describes its types (rosbags >= 0.10 reads an MCAP's types from it)."""
+    try:
+        msgdef = _msgdef_text(conn) or store.generate_msgdef(conn.msgtype, ros_version=2)[0]
+        digest = conn.digest or store.hash_rihs01(conn.msgtype)
+    except Exception as e:  # rosbags raises several types for a type it does not know
+        raise BagError(f"topic {conn.topic}", f"cannot copy type {conn.msgtype}: no definition in the bag and "
+                                              f"none known ({_reason(e)})") from None
+    return msgdef, digest
+
+
 class _SqliteOut(_RosbagsOut):
     """ROS 2 sqlite3 bag writer (rosbags, metadata v8), keeping QoS profiles and message compression."""
 
     def __init__(self, path: Path, reader: AnyReader):
-        self.writer = Ros2Writer(path)
+        self.writer = _ros2_writer(path)
         mode = reader.readers[0].compression_mode
         if mode:
             self.writer.set_compression(Ros2Writer.CompressionMode[mode.upper()], Ros2Writer.CompressionFormat.ZSTD)
@@ -474,12 +520,7 @@ class _SqliteOut(_RosbagsOut):
         self.store = _typestore()
 
     def copy(self, conn: Connection) -> Connection:
-        try:  # bags before Iron carry no definitions: take them from the type store
-            msgdef = conn.msgdef or self.store.generate_msgdef(conn.msgtype, ros_version=2)[0]
-            digest = conn.digest or self.store.hash_rihs01(conn.msgtype)
-        except Exception as e:  # rosbags raises several types for a type it does not know
-            raise BagError(f"topic {conn.topic}", f"cannot copy type {conn.msgtype}: no definition in the bag and "
-                                                  f"none known ({_reason(e)})") from None
+        msgdef, digest = _ros2_definition(self.store, conn)
         return self.writer.add_connection(conn.topic, conn.msgtype, msgdef=msgdef, rihs01=digest,
                                           serialization_format=conn.ext.serialization_format,
                                           offered_qos_profiles=conn.ext.offered_qos_profiles)
@@ -514,7 +555,8 @@ class _McapOut:
         return cid
 
     def copy(self, conn: Connection) -> int:
-        return self._channel(conn.topic, conn.msgtype, conn.msgdef, conn.ext.offered_qos_profiles, conn.digest)
+        msgdef, digest = _ros2_definition(self.store, conn)
+        return self._channel(conn.topic, conn.msgtype, msgdef, _qos_text(conn.ext.offered_qos_profiles), digest)
 
     def cloud(self, topic: str) -> int:
         return self._channel(topic, POINTCLOUD2, self.store.generate_msgdef(POINTCLOUD2, ros_version=2)[0], "",
