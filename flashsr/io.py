@@ -410,6 +410,12 @@ def same_file(a: "str | Path", b: "str | Path") -> bool:
         return False
 
 
+def same_path(a: "str | Path", b: "str | Path") -> bool:
+    """True if writing ``b`` would write ``a``: the same existing file (:func:`same_file`: hard links, symlinks) or
+    the same path once resolved (``./x``, ``../dir/x``; also when neither exists yet)."""
+    return same_file(a, b) or Path(a).resolve() == Path(b).resolve()
+
+
 _SAFE_STEM = re.compile(r"[^A-Za-z0-9._+-]")
 
 

@@ -372,6 +372,35 @@ def test_debug_prints_the_traceback_too(workspace, capsys, monkeypatch):
     assert rc == 2 and "Traceback" in err
 
 
+def test_stop_signals_exit_as_the_shell_reports_them():
+    """Ctrl-C 130; a stop signal turned into an interrupt (flashsr stream) 128 + its number, named in the line."""
+    from flashsr.errors import Stopped, error_line, exit_code
+
+    assert exit_code(KeyboardInterrupt()) == 130
+    assert (exit_code(Stopped(signal.SIGTERM)), exit_code(Stopped(signal.SIGHUP))) == (143, 129)
+    assert error_line(Stopped(signal.SIGTERM)).startswith("stopped by SIGTERM; finished outputs are kept")
+
+
+def test_stop_signals_raise_in_the_main_thread_and_wait_while_held():
+    from flashsr.errors import Stopped, stop_signals
+
+    before = signal.getsignal(signal.SIGTERM)
+    with stop_signals() as stop:
+        with pytest.raises(Stopped) as raised:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler raises before this ends
+        assert raised.value.signum == signal.SIGTERM
+        finished = []
+        with pytest.raises(Stopped) as raised:
+            with stop.held():
+                os.kill(os.getpid(), signal.SIGHUP)
+                os.kill(os.getpid(), signal.SIGINT)  # held too; the first signal is the one raised
+                time.sleep(0.05)
+                finished.append(True)
+        assert finished and raised.value.signum == signal.SIGHUP
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
 @pytest.mark.slow
 def test_ctrl_c_ends_with_one_line_and_a_rerun_resumes(tmp_path):
     """SIGINT in the middle of an upsample: exit 130, one stderr line, only complete outputs (no temporary
@@ -422,6 +451,7 @@ def sensor_workspace(real_data, tmp_path, monkeypatch) -> Path:
     shutil.copytree(real_data / "rosbag" / "nebula_vlp16", ws / "vlp16_bag")
     shutil.copy(real_data / "rosbag" / "embag_luminar_test.bag", ws / "luminar.bag")
     (ws / "earlier.mcap").write_bytes(b"an earlier recording")
+    (ws / "link.mcap").symlink_to("vlp16.pcap")
     monkeypatch.chdir(ws)
     return ws
 
@@ -461,6 +491,19 @@ SENSOR_CASES = [
     ("stream-truncated-pcap", ["stream", "--pcap", "truncated.pcap", "--mcap", "s.mcap"], 2, "truncated"),
     ("stream-no-output", ["stream", "--pcap", "vlp16.pcap"], 2, "--mcap"),
     ("stream-existing-mcap", ["stream", "--pcap", "vlp16.pcap", "--mcap", "earlier.mcap"], 2, "earlier.mcap"),
+    # an output that is an input: refused before --overwrite is looked at (paths compared resolved, links followed)
+    ("stream-mcap-is-the-pcap", ["stream", "--pcap", "vlp16.pcap", "--mcap", "vlp16.pcap"], 2,
+     "--mcap vlp16.pcap: is the input --pcap vlp16.pcap"),
+    ("stream-mcap-is-the-pcap-overwrite", ["stream", "--pcap", "vlp16.pcap", "--mcap", "vlp16.pcap", "--overwrite"],
+     2, "is the input --pcap"),
+    ("stream-mcap-is-the-pcap-spelt-otherwise", ["stream", "--pcap", "vlp16.pcap", "--mcap", "../sws/vlp16.pcap",
+                                                 "--overwrite"], 2, "is the input --pcap"),
+    ("stream-mcap-links-to-the-pcap", ["stream", "--pcap", "vlp16.pcap", "--mcap", "link.mcap", "--overwrite"], 2,
+     "is the input --pcap"),
+    ("stream-mcap-is-the-metadata", ["stream", "--pcap", "os64.pcap", "--metadata", "os64.json", "--mcap",
+                                     "os64.json", "--overwrite"], 2, "is the input --metadata os64.json"),
+    ("stream-mcap-is-the-metadata-found", ["stream", "--pcap", "os64.pcap", "--mcap", "os64.json", "--overwrite"],
+     2, "is the input --metadata os64.json"),
     ("stream-ouster-without-metadata", ["stream", "--pcap", "os64_no_metadata/capture.pcap", "--mcap", "s.mcap"],
      2, "metadata"),
 ]

@@ -5,8 +5,12 @@ from __future__ import annotations
 import base64
 import json
 import os
+import re
+import signal
 import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
 from collections import defaultdict
@@ -225,6 +229,34 @@ def test_ctrl_c_keeps_a_complete_mcap(hdl32, tmp_path):
         receiver.close()
     assert stats.interrupted and stats.upsampled == 1 and "(interrupted)" in stats.summary()
     assert len(_read_mcap(out)[DENSE_TOPIC]) == 1 and [p.name for p in tmp_path.iterdir()] == ["stopped.mcap"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
+def test_stop_signals_keep_a_complete_mcap(hdl32, tmp_path, signum):
+    """``systemctl stop`` (SIGTERM) or a closed terminal (SIGHUP) mid-stream ends it as Ctrl-C does: the MCAP file
+    is finished and renamed into place holding every frame the summary says was published; exit 128 + signal."""
+    pcap, reference = hdl32
+    out = tmp_path / "run.mcap"
+    cmd = [sys.executable, "-m", "flashsr.cli", "stream", "--pcap", str(pcap), "--mcap", str(out), "--model",
+           "bilinear_skip", "--policy", "block", "-v"]
+    child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    before = []
+    for line in child.stderr:  # the replay (0.48 s at its recorded rate) is still running after the first frame
+        before.append(line)
+        if line.startswith("frame 0 "):
+            break
+    child.send_signal(signum)
+    stdout, stderr = child.communicate(timeout=60)
+    name = signal.Signals(signum).name
+    assert child.returncode == 128 + signum, "".join(before) + stderr
+    assert "Traceback" not in stderr and "error:" not in stderr
+    summary = re.search(r"up-sampled (\d+),", stdout)
+    assert summary and f"(stopped by {name})" in stdout and f"wrote {out}" in stdout, stdout
+    published = int(summary.group(1))
+    assert 1 <= published < len(reference)  # stopped mid-run
+    assert len(_read_mcap(out)[DENSE_TOPIC]) == published
+    assert [p.name for p in tmp_path.iterdir()] == ["run.mcap"]  # no temporary left
 
 
 def test_max_rate_replay_loses_nothing(hdl32):

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from flashsr.errors import UsageError, WorkError  # noqa: F401 - the verbs import both from here
-from flashsr.io import SCAN_SUFFIXES, is_scan_file
+from flashsr.io import SCAN_SUFFIXES, is_scan_file, same_path
 from flashsr.sensors import SENSORS, Sensor, get_sensor
 
 if TYPE_CHECKING:
@@ -105,6 +105,16 @@ def check_out_file(option: str, out: Path, overwrite: bool = True) -> None:
     if out.exists() and not overwrite:
         raise UsageError(f"{option} {out}: exists; pass --overwrite to replace it")
     _check_parents(option, out)
+
+
+def check_not_input(option: str, out: Path, inputs: "dict[str, str | Path | None]") -> None:
+    """Refuse an output that is one of ``inputs`` (``{option: path}``, None skipped), also through a link or another
+    spelling of its path (:func:`flashsr.io.same_path`); with or without ``--overwrite``, an input is never
+    written."""
+    for name, path in inputs.items():
+        if path is not None and same_path(path, out):
+            raise UsageError(f"{option} {out}: is the input {name} {path}; writing it would replace the input, "
+                             "choose another output path")
 
 
 def check_columns(columns: int | None) -> None:

@@ -5,9 +5,15 @@
 it is read (``--rate max``) and receives it the same way. Clouds go to Foxglove (``--foxglove [HOST:]PORT``)
 and/or an MCAP file (``--mcap OUT``); see ``docs/streaming.md``.
 
-Exit codes: 0 the stream ended (a replay's end); 130 stopped by Ctrl-C, outputs complete; 2 refused before
-streaming (bad options, unknown sensor, Ouster without metadata, unreadable pcap, port in use, output exists);
-1 the stream failed (what was published is kept). Errors are one line on stderr (:mod:`flashsr.errors`).
+Stopping: Ctrl-C (SIGINT), SIGTERM (``kill``, ``systemctl stop``) and SIGHUP (the terminal closed) all end the
+stream the same way: the frame being up-sampled is dropped, the MCAP file is finished with every frame published and
+renamed into place, the summary is printed (:class:`flashsr.errors.stop_signals`). A signal that comes while the
+outputs are being finished waits until they are.
+
+Exit codes: 0 the stream ended (a replay's end); 130 stopped by Ctrl-C, 143 by SIGTERM, 129 by SIGHUP (128 + the
+signal, as a shell reports it), outputs complete; 2 refused before streaming (bad options, unknown sensor, Ouster
+without metadata, unreadable pcap, port in use, output exists, an output that is an input); 1 the stream failed
+(what was published is kept). Errors are one line on stderr (:mod:`flashsr.errors`).
 """
 from __future__ import annotations
 
@@ -15,7 +21,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from flashsr.commands._errors import UsageError, WorkError, first_line
+from flashsr.commands._errors import UsageError, WorkError, check_not_input, first_line
+from flashsr.errors import interrupted_exit_code, stop_signals
 
 VELODYNE_PORT, OUSTER_PORT = 2368, 7502
 
@@ -105,6 +112,12 @@ def _check_mcap(args: argparse.Namespace) -> None:
     out = Path(args.mcap)
     if out.is_dir():
         raise UsageError(f"--mcap {out}: is a folder; give a file name")
+    metadata = args.metadata
+    if metadata is None and args.pcap is not None:
+        from flashsr.sources import find_metadata
+
+        metadata = find_metadata(args.pcap)
+    check_not_input("--mcap", out, {"--pcap": args.pcap, "--metadata": metadata})
     if out.exists() and not args.overwrite:
         raise UsageError(f"--mcap {out}: exists; pass --overwrite to replace")
     if not out.parent.is_dir():
@@ -112,6 +125,11 @@ def _check_mcap(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    with stop_signals() as stop:  # SIGTERM and SIGHUP stop the stream as Ctrl-C does
+        return _run(args, stop)
+
+
+def _run(args: argparse.Namespace, stop: stop_signals) -> int:
     if args.mcap is None and args.foxglove is None:
         raise UsageError("nowhere to publish: give --foxglove [HOST:]PORT and/or --mcap OUT")
     if args.pcap is None and args.rate != "realtime":
@@ -178,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
     sinks = ([f"Foxglove ws://{foxglove_at[0]}:{publisher.port}"] if foxglove_at else []) + (
         [f"MCAP {args.mcap}"] if args.mcap else [])
     print(f"stream: {source}; model {name}; publishing to {', '.join(sinks)}; "
-          "Ctrl-C to stop", file=sys.stderr)
+          "Ctrl-C (or SIGTERM) to stop", file=sys.stderr)
     on_frame = (lambda frame: print(frame.line(), file=sys.stderr)) if args.verbose else None
     try:
         stats = live.run(receiver, decode, upsampler, publisher, policy=args.policy, frame_id=args.frame_id,
@@ -187,7 +205,8 @@ def run(args: argparse.Namespace) -> int:
     except Exception as e:  # noqa: BLE001 - a failed stream is one line; what was published is kept
         raise WorkError(f"stream failed: {first_line(e)}") from e
     finally:
-        publisher.close()
-        receiver.close()
+        with stop.held():  # a signal now waits until the MCAP file is finished and in place
+            publisher.close()
+            receiver.close()
     print(f"stream: {stats.summary()}" + (f"; wrote {args.mcap}" if args.mcap else ""))
-    return 130 if stats.interrupted else 0
+    return interrupted_exit_code(stats.interrupt) if stats.interrupted else 0

@@ -21,6 +21,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
+from flashsr.errors import Stopped
 from flashsr.live.publish import Publisher
 from flashsr.live.udp import Packet, UdpReceiver, replay
 from flashsr.sensors import Sensor
@@ -135,7 +136,9 @@ class FrameLog:
 class LiveStats:
     """Counts of a stream: complete rotations received (``frames_in``), ``upsampled`` (each also published),
     ``dropped`` by the policy, ``partial`` rotations dropped (cut by the start or end), datagrams received and,
-    for a replay, sent; per-frame latencies (s); whether Ctrl-C ended it."""
+    for a replay, sent; per-frame latencies (s); the interrupt that ended it, if one did (Ctrl-C's
+    ``KeyboardInterrupt``, or :class:`flashsr.errors.Stopped` for SIGTERM/SIGHUP under
+    :class:`flashsr.errors.stop_signals`)."""
 
     frames_in: int = 0
     upsampled: int = 0
@@ -144,7 +147,12 @@ class LiveStats:
     packets: int = 0
     packets_sent: int | None = None
     latencies_s: list[float] = field(default_factory=list)
-    interrupted: bool = False
+    interrupt: KeyboardInterrupt | None = None
+
+    @property
+    def interrupted(self) -> bool:
+        """Whether Ctrl-C or a stop signal ended the stream."""
+        return self.interrupt is not None
 
     def summary(self) -> str:
         lat = np.asarray(self.latencies_s) * 1e3
@@ -154,7 +162,11 @@ class LiveStats:
                 if self.packets_sent is not None and self.packets_sent > self.packets else "")
         return (f"frames in {self.frames_in}, up-sampled {self.upsampled}, dropped {self.dropped}, partial "
                 f"rotations dropped {self.partial}; {latency}; {self.packets} packets{lost}"
-                + (" (interrupted)" if self.interrupted else ""))
+                + (f" ({_stopped_by(self.interrupt)})" if self.interrupted else ""))
+
+
+def _stopped_by(interrupt: KeyboardInterrupt) -> str:
+    return f"stopped by {interrupt.name}" if isinstance(interrupt, Stopped) else "interrupted"
 
 
 def _receive(receiver: UdpReceiver, decode: Decoder, rotations: _Rotations, stats: LiveStats) -> None:
@@ -184,7 +196,8 @@ def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publi
         replay_packets: Iterable[tuple[float, bytes]] | None = None, realtime: bool = True,
         on_frame: Callable[[FrameLog], None] | None = None) -> LiveStats:
     """Receive, up-sample and publish until the receiver ends (the end of a replay, :meth:`UdpReceiver.stop`)
-    or Ctrl-C (``interrupted`` in the result; the caller still closes ``publisher``). Errors of the decoder, the
+    or Ctrl-C, or another ``KeyboardInterrupt`` (``interrupted`` in the result; the caller still closes
+    ``publisher``). Errors of the decoder, the
     replay or the up-sampler are raised here once the threads have stopped.
 
     Args:
@@ -224,8 +237,8 @@ def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publi
             if on_frame is not None:
                 on_frame(FrameLog(result.frame_id, rotation.stamp_s, len(rotation.points), len(dense),
                                   result.dropped_before, result.compute_s, latency))
-    except KeyboardInterrupt:
-        stats.interrupted = True
+    except KeyboardInterrupt as e:  # Ctrl-C, or a stop signal under flashsr.errors.stop_signals
+        stats.interrupt = e
     finally:
         stop.set()
         receiver.stop()

@@ -65,7 +65,7 @@ from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 from rosbags.rosbag2 import Writer as Ros2Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from flashsr.io import ScanFileError, same_file
+from flashsr.io import ScanFileError, same_path
 from flashsr.sensors import Sensor, get_sensor
 from flashsr.sources import bag_root
 
@@ -595,7 +595,7 @@ _WRITERS = {"ros1": _Ros1Out, "sqlite3": _SqliteOut, "mcap": _McapOut}
 
 
 def _check_paths(src: Path, dst: Path, overwrite: bool) -> None:
-    if same_file(src, dst) or src.resolve() == dst.resolve():
+    if same_path(src, dst):
         raise BagError(dst, "output would replace the input bag; choose another output path")
     if dst.resolve().is_relative_to(src.resolve()) or src.resolve().is_relative_to(dst.resolve()):
         raise BagError(dst, f"output must not contain or lie inside the input bag {src}")
