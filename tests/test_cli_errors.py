@@ -449,6 +449,10 @@ def sensor_workspace(real_data, tmp_path, monkeypatch) -> Path:
     (ws / "truncated.pcap").write_bytes(data[: len(data) // 2 + 7])
     (ws / "text.pcap").write_text("not a capture\n")
     shutil.copytree(real_data / "rosbag" / "nebula_vlp16", ws / "vlp16_bag")
+    (ws / "vlp16_no_metadata").mkdir()  # the .db3 (and the stray .pcd beside it) without its metadata.yaml
+    for f in (real_data / "rosbag" / "nebula_vlp16").iterdir():
+        if f.name != "metadata.yaml":
+            shutil.copyfile(f, ws / "vlp16_no_metadata" / f.name)
     shutil.copy(real_data / "rosbag" / "embag_luminar_test.bag", ws / "luminar.bag")
     (ws / "earlier.mcap").write_bytes(b"an earlier recording")
     (ws / "link.mcap").symlink_to("vlp16.pcap")
@@ -475,6 +479,10 @@ SENSOR_CASES = [
                                     "bilinear_skip"], 2, "/velodyne_packets"),
     ("upsample-bag-onto-itself", ["upsample", "vlp16_bag", "-o", "vlp16_bag", "--model", "bilinear_skip"], 2,
      "vlp16_bag"),
+    ("upsample-bag-without-metadata", ["upsample", "vlp16_no_metadata", "-o", "o", "--model", "bilinear_skip"], 2,
+     "1673400471837873222_0.db3: a ROS 2 bag without its metadata.yaml"),
+    ("upsample-bag-db3-without-metadata", ["upsample", "vlp16_no_metadata/1673400471837873222_0.db3", "-o", "o",
+                                           "--model", "bilinear_skip"], 2, "ros2 bag reindex vlp16_no_metadata"),
     ("upsample-bag-without-rings", ["upsample", "luminar.bag", "--topic", "/luminar_pointcloud", "-o", "o.bag",
                                     "--model", "bilinear_skip"], 2, "no beam table"),
     ("upsample-bag-model-of-another-sensor", ["upsample", "vlp16_bag", "-o", "o", "--model", "flash_small"], 2,

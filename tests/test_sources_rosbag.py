@@ -3,6 +3,7 @@ every original message intact plus the up-sampled topic; Velodyne packets decode
 PointCloud2 layouts and the error cases come from small synthetic bags written in tmp_path."""
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from scipy.spatial import cKDTree
 from flashsr.infer import Upsampler
 from flashsr.io import read_scan
 from flashsr.sensors import get_sensor
+from flashsr.sources import is_bag
 from flashsr.sources import rosbag as rb
 
 REAL_BAGS = {  # name: (cloud topic, clouds, default output topic)
@@ -313,6 +315,25 @@ def test_truncated_and_corrupt_bags(bags: Path, tmp_path: Path):
     with pytest.raises(rb.BagError, match="cut_vlp16: .*corrupt"):
         rb.write_upsampled_bag(folder, tmp_path / "out", None, lambda c: c.points)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.bag", "cut_vlp16", "junk.bag"]
+
+
+@pytest.mark.real
+def test_ros2_bag_without_metadata_is_an_error_naming_the_db3(bags: Path, tmp_path: Path):
+    """A bag folder whose metadata.yaml is lost is a bag that cannot be opened, not a folder of scans (its stray
+    .pcd would be up-sampled instead): the error names the .db3 and the command that rebuilds the metadata."""
+    folder = tmp_path / "vlp16"
+    folder.mkdir()
+    for f in (bags / "nebula_vlp16").iterdir():
+        if f.name != "metadata.yaml":
+            shutil.copyfile(f, folder / f.name)
+    db3 = next(folder.glob("*.db3"))
+    for path in (folder, db3):
+        assert rb.bag_root(path) == folder and is_bag(path)
+        with pytest.raises(rb.BagError, match=rf"{db3}: a ROS 2 bag without its metadata.yaml.*"
+                                              rf"ros2 bag reindex {folder}"):
+            rb.list_topics(path)
+    assert sorted(p.name for p in folder.iterdir()) == sorted(p.name for p in (bags / "nebula_vlp16").iterdir()
+                                                              if p.name != "metadata.yaml")
 
 
 def test_refuses_input_as_output_existing_output_and_nesting(tmp_path: Path):

@@ -205,18 +205,27 @@ def rotation_name(path: "str | Path", rot: Rotation) -> str:
 
 
 def bag_root(path: "str | Path") -> Path:
-    """The path rosbags opens: a ``.bag`` file, or the folder of a ROS 2 bag (given as it or a file inside it)."""
+    """The path rosbags opens: a ``.bag`` file, or the folder of a ROS 2 bag (given as it or a file inside it; a
+    ``.db3`` means its folder even when the ``metadata.yaml`` beside it is missing)."""
     path = Path(path)
-    if path.is_file() and (path.parent / "metadata.yaml").is_file() and path.suffix in (".db3", ".mcap", ".yaml"):
+    if path.is_file() and path.suffix in (".db3", ".mcap", ".yaml") and (
+            path.suffix == ".db3" or (path.parent / "metadata.yaml").is_file()):
         return path.parent
     return path
 
 
+def ros2_storage(folder: "str | Path") -> list[Path]:
+    """The sqlite3 storage files (``*.db3``) of a ROS 2 bag folder, sorted."""
+    return sorted(p for p in Path(folder).glob("*.db3") if p.is_file())
+
+
 def is_bag(path: "str | Path") -> bool:
     """True for a ROS 1 ``.bag`` path (existing or not, so that a missing one is reported as a bag) or a ROS 2
-    bag folder (or a file inside one); decided without importing rosbags."""
+    bag folder (or a file inside one); decided without importing rosbags. A folder holding ``.db3`` files but no
+    ``metadata.yaml`` is a bag too, one that cannot be opened (:func:`flashsr.sources.rosbag.bag_format` says how to
+    rebuild it), never a folder of scans whose ``.db3`` is skipped and whose other files are read instead."""
     root = bag_root(path)
-    return root.suffix == ".bag" or (root.is_dir() and (root / "metadata.yaml").is_file())
+    return root.suffix == ".bag" or (root.is_dir() and ((root / "metadata.yaml").is_file() or bool(ros2_storage(root))))
 
 
 def rotation_image(rot: Rotation, sensor: Sensor | None = None) -> np.ndarray:

@@ -42,7 +42,9 @@ rosbags versions: every one from 0.9.23 (ouster-sdk 1.0's pin) to 0.11 reads and
 interfaces differ the feature is detected, not the version ("rosbags 0.9 to 0.11" below).
 
 Problems raise :class:`BagError` (a ``ValueError``) naming the bag and the problem: no such topic (the topics are
-listed), an ambiguous topic, a truncated or corrupt bag, a PointCloud2 without x/y/z, an unsupported message type.
+listed), an ambiguous topic, a ROS 2 bag folder whose ``metadata.yaml`` is missing (naming its ``.db3`` and
+``ros2 bag reindex FOLDER``, which rebuilds it), a truncated or corrupt bag, a PointCloud2 without x/y/z, an
+unsupported message type.
 """
 from __future__ import annotations
 
@@ -67,7 +69,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from flashsr.io import ScanFileError, same_path
 from flashsr.sensors import Sensor, get_sensor
-from flashsr.sources import bag_root
+from flashsr.sources import bag_root, ros2_storage
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 VELODYNE_SCAN = "velodyne_msgs/msg/VelodyneScan"
@@ -143,6 +145,12 @@ def bag_format(path: "str | Path") -> BagFormat:
     meta = root / "metadata.yaml"
     if root.is_dir():
         if not meta.is_file():
+            storage = ros2_storage(root)
+            if storage:
+                more = f" (and {len(storage) - 1} more .db3)" if len(storage) > 1 else ""
+                raise BagError(storage[0], f"a ROS 2 bag without its metadata.yaml{more}: {root} has none, and it is "
+                                           f"needed to open the bag; rebuild it with ROS 2's 'ros2 bag reindex {root}' "
+                                           "or put the bag's original metadata.yaml back beside the .db3")
             raise BagError(root, "not a ROS 2 bag folder (no metadata.yaml)")
         text = meta.read_text(errors="replace")
         return "mcap" if "storage_identifier: mcap" in text else "sqlite3"
