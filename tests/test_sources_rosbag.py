@@ -3,6 +3,7 @@ every original message intact plus the up-sampled topic; Velodyne packets decode
 PointCloud2 layouts and the error cases come from small synthetic bags written in tmp_path."""
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -10,13 +11,13 @@ import pytest
 import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag1 import Writer as Ros1Writer
-from rosbags.rosbag2 import Writer as Ros2Writer
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial import cKDTree
 
 from flashsr.infer import Upsampler
 from flashsr.io import read_scan
 from flashsr.sensors import get_sensor
+from flashsr.sources import is_bag
 from flashsr.sources import rosbag as rb
 
 REAL_BAGS = {  # name: (cloud topic, clouds, default output topic)
@@ -198,7 +199,7 @@ def _write_bag(fmt: str, path: Path, messages: dict[str, list]) -> Path:
         conns = {t: writer._channel(t, typ, store.generate_msgdef(typ, ros_version=2)[0], "")
                  for t, typ in topics.items()}
     else:
-        writer = Ros1Writer(path) if fmt == "ros1" else Ros2Writer(path)
+        writer = Ros1Writer(path) if fmt == "ros1" else rb._ros2_writer(path)
         writer.open()
         conns = {t: writer.add_connection(t, typ, typestore=store) for t, typ in topics.items()}
     write = writer.write
@@ -323,6 +324,25 @@ def test_truncated_and_corrupt_bags(bags: Path, tmp_path: Path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.bag", "cut_vlp16", "junk.bag"]
 
 
+@pytest.mark.real
+def test_ros2_bag_without_metadata_is_an_error_naming_the_db3(bags: Path, tmp_path: Path):
+    """A bag folder whose metadata.yaml is lost is a bag that cannot be opened, not a folder of scans (its stray
+    .pcd would be up-sampled instead): the error names the .db3 and the command that rebuilds the metadata."""
+    folder = tmp_path / "vlp16"
+    folder.mkdir()
+    for f in (bags / "nebula_vlp16").iterdir():
+        if f.name != "metadata.yaml":
+            shutil.copyfile(f, folder / f.name)
+    db3 = next(folder.glob("*.db3"))
+    for path in (folder, db3):
+        assert rb.bag_root(path) == folder and is_bag(path)
+        with pytest.raises(rb.BagError, match=rf"{db3}: a ROS 2 bag without its metadata.yaml.*"
+                                              rf"ros2 bag reindex {folder}"):
+            rb.list_topics(path)
+    assert sorted(p.name for p in folder.iterdir()) == sorted(p.name for p in (bags / "nebula_vlp16").iterdir()
+                                                              if p.name != "metadata.yaml")
+
+
 def test_refuses_input_as_output_existing_output_and_nesting(tmp_path: Path):
     src = _write_bag("ros1", tmp_path / "in.bag", {"/points": [_cloud_msg(_store("ros1"), _xyz(5))]})
     (tmp_path / "link.bag").symlink_to(src)
@@ -368,6 +388,19 @@ def test_out_topic_option_and_clash(tmp_path: Path):
     assert rb.list_topics(tmp_path / "a.bag")["/dense"] == rb.POINTCLOUD2
     with pytest.raises(rb.BagError, match="output topic '/chatter' exists"):
         rb.write_upsampled_bag(src, tmp_path / "b.bag", "/points", lambda c: c.points, out_topic="/chatter")
+
+
+def test_definitions_and_qos_of_every_rosbags_version():
+    """rosbags 0.9 gives a connection's definition and QoS as text; 0.10 and later as a MessageDefinition (format,
+    data) and a list of Qos: both come out as the text a bag stores."""
+    from types import SimpleNamespace
+
+    text = "std_msgs/Header header\n"
+    assert rb._msgdef_text(SimpleNamespace(msgdef=text)) == text
+    assert rb._msgdef_text(SimpleNamespace(msgdef=SimpleNamespace(format=1, data=text))) == text
+    assert rb._msgdef_text(SimpleNamespace(msgdef=None)) == ""
+    assert rb._qos_text("- history: 1\n  depth: 10") == "- history: 1\n  depth: 10"
+    assert rb._qos_text([]) == ""
 
 
 # --- CLI and LAS --------------------------------------------------------------------------------------------------
