@@ -57,8 +57,10 @@ def test_ratios():
 
 @pytest.mark.slow
 def test_compile_and_bf16_modes(capsys):
+    # a small peak product: on a CPU without native bf16 (AMD Zen 3) the default 4096-square bf16 product is
+    # emulated and takes minutes
     assert main(["benchmark", "--models", "bicubic", "--modes", "eager,compile,bf16", "--repeats", "2",
-                 "--mc-samples", "0", "--width", "256", "--warmup", "1"]) == 0
+                 "--mc-samples", "0", "--width", "256", "--warmup", "1", "--peak-size", "256"]) == 0
     header = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("Method"))
     assert [cell.strip() for cell in header.split("|")] == ["Method", "eager", "compile", "bf16"]
 

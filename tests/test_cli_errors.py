@@ -470,6 +470,10 @@ def test_stop_signals_raise_in_the_main_thread_and_wait_while_held():
     assert signal.getsignal(signal.SIGTERM) is before
 
 
+#: hard links to one scan: enough that the run outlasts the moment its first output appears by seconds
+N_SCANS = 300
+
+
 @pytest.mark.slow
 def test_ctrl_c_ends_with_one_line_and_a_rerun_resumes(tmp_path):
     """SIGINT in the middle of an upsample: exit 130, one stderr line, only complete outputs (no temporary
@@ -477,7 +481,7 @@ def test_ctrl_c_ends_with_one_line_and_a_rerun_resumes(tmp_path):
     src, out = tmp_path / "in", tmp_path / "out"
     src.mkdir()
     _cloud(7, n=120_000).tofile(src / "000000.bin")
-    for i in range(1, 60):
+    for i in range(1, N_SCANS):
         os.link(src / "000000.bin", src / f"{i:06d}.bin")
     before = snapshot(src)
     cmd = [sys.executable, "-m", "flashsr.cli", "upsample", str(src), "-o", str(out), "--model", "bilinear_skip",
@@ -492,12 +496,12 @@ def test_ctrl_c_ends_with_one_line_and_a_rerun_resumes(tmp_path):
     assert err.splitlines() == ["error: interrupted (Ctrl-C); finished outputs are kept, unfinished ones were not "
                                 "written"]
     kept = {p.name: p.read_bytes() for p in out.iterdir()}
-    assert kept and len(kept) < 60 and not [n for n in kept if n.startswith(".")]  # no partial (temporary) file
+    assert kept and len(kept) < N_SCANS and not [n for n in kept if n.startswith(".")]  # no partial (temporary) file
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
-    assert f"written {60 - len(kept)}, skipped {len(kept)} existing, failed 0" in rerun.stdout
+    assert f"written {N_SCANS - len(kept)}, skipped {len(kept)} existing, failed 0" in rerun.stdout
     assert {n: (out / n).read_bytes() for n in kept} == kept
-    assert len({p.read_bytes() for p in out.iterdir()}) == 1  # one input, 60 names: every output complete
+    assert len({p.read_bytes() for p in out.iterdir()}) == 1  # one input, many names: every output complete
     assert snapshot(src) == before
 
 

@@ -147,8 +147,8 @@ def test_api_refuses_what_the_cli_refuses(real_data, kitti_scan, tmp_path, capsy
     with pytest.raises(ScanFileError, match="outside the vertical field of view"):
         up.upsample(vlp[:, :4])
     for path, why in ((real_data / "kitti-hdl64" / "kitti_raw_seqA_0000000000.bin", "full-resolution"),):
-        assert main(["upsample", str(path), "-o", str(tmp_path / "o"), "--model", "tulip_tiny"]) == 1
-        assert why in capsys.readouterr().out
+        assert main(["upsample", str(path), "-o", str(tmp_path / "o"), "--model", "tulip_tiny"]) == 2
+        assert why in capsys.readouterr().err  # the only scan refused: a mistake, one line on stderr
 
 
 def test_keep_and_range_options_are_checked(kitti_scan, tmp_path, capsys):
