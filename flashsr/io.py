@@ -126,26 +126,33 @@ def _read_raw(path: Path, size: int, columns: int) -> np.ndarray:
     return np.fromfile(path, dtype="<f4").reshape(-1, columns)
 
 
+#: Coordinates farther than this (metres) are no LiDAR measurement (the longest-range sensors reach ~1 km): such
+#: points are dropped like NaN ones, with a note.
+MAX_COORD_M = 1e4
+
+
 def _validate_points(path: Path, pts: np.ndarray, nonfinite: str,
                      notes: list[str] | None = None) -> np.ndarray:
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ScanFileError(path, f"points must be (N, >=3), got shape {pts.shape}")
     if len(pts) == 0:
         raise ScanFileError(path, "file holds no points")
-    if np.isfinite(pts).all():  # the common case, 20x faster than the per-point test below
+    if np.isfinite(pts).all() and np.abs(pts[:, :3]).max() <= MAX_COORD_M:  # the common case, 20x faster
         return np.ascontiguousarray(pts)
-    bad = ~np.isfinite(pts[:, :3]).all(axis=1)
+    with np.errstate(invalid="ignore"):
+        bad = ~(np.abs(pts[:, :3]) <= MAX_COORD_M).all(axis=1)  # NaN compares False: bad too
     if bad.any():
+        what = f"NaN/Inf coordinates or coordinates beyond {MAX_COORD_M:g} m"
         if nonfinite == "error":
-            raise ScanFileError(path, f"{int(bad.sum())} points have NaN/Inf coordinates")
-        note = f"{path}: dropped {int(bad.sum())} of {len(pts)} points with NaN/Inf coordinates"
+            raise ScanFileError(path, f"{int(bad.sum())} points have {what}")
+        note = f"{path}: dropped {int(bad.sum())} of {len(pts)} points with {what}"
         if notes is None:
             warnings.warn(note)
         else:
             notes.append(note)
         pts = pts[~bad]
         if len(pts) == 0:
-            raise ScanFileError(path, "no finite points left")
+            raise ScanFileError(path, f"no points left: every point has {what}")
     return np.ascontiguousarray(pts)
 
 

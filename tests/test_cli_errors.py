@@ -571,6 +571,9 @@ SENSOR_CASES = [
      "--sensor banana"),
     ("stream-truncated-pcap", ["stream", "--pcap", "truncated.pcap", "--mcap", "s.mcap"], 2, "truncated"),
     ("stream-no-output", ["stream", "--pcap", "vlp16.pcap"], 2, "--mcap"),
+    ("stream-udp-port-too-large", ["stream", "--udp", "70000", "--mcap", "s.mcap"], 2, "--udp 70000"),
+    ("stream-udp-port-negative", ["stream", "--udp", "-5", "--mcap", "s.mcap"], 2, "--udp -5"),
+    ("stream-bad-device", ["stream", "--udp", "0", "--mcap", "s.mcap", "--device", "tpu"], 2, "tpu"),
     ("stream-existing-mcap", ["stream", "--pcap", "vlp16.pcap", "--mcap", "earlier.mcap"], 2, "earlier.mcap"),
     # an output that is an input: refused before --overwrite is looked at (paths compared resolved, links followed)
     ("stream-mcap-is-the-pcap", ["stream", "--pcap", "vlp16.pcap", "--mcap", "vlp16.pcap"], 2,

@@ -121,8 +121,22 @@ def test_nonfinite_points_dropped_with_warning_or_error(tmp_path):
     np.full((4, 4), np.nan, np.float32).tofile(tmp_path / "allnan.bin")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        with pytest.raises(ScanFileError, match="no finite points"):
+        with pytest.raises(ScanFileError, match="no points left"):
             read_scan(tmp_path / "allnan.bin")
+
+
+def test_points_beyond_any_lidar_range_are_dropped_like_nan_ones(tmp_path):
+    """One point at 1e30 m is dropped with a note; a scan whose every point is that far is refused (it used to
+    be copied to the output, "written 1", with nothing up-sampled)."""
+    pts = np.ones((10, 4), np.float32)
+    pts[4, :3] = 1e30
+    pts.tofile(tmp_path / "far.bin")
+    notes: list[str] = []
+    out = read_scan(tmp_path / "far.bin", notes=notes)
+    assert len(out) == 9 and (np.abs(out[:, :3]) < 1e4).all() and "beyond 10000 m" in notes[0]
+    (np.ones((10, 4), np.float32) * 1e30).tofile(tmp_path / "allfar.bin")
+    with pytest.raises(ScanFileError, match="no points left"):
+        read_scan(tmp_path / "allfar.bin", notes=[])
 
 
 @pytest.mark.parametrize("suffix", [".bin", ".pcd", ".ply", ".npy"])

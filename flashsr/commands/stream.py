@@ -21,8 +21,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from flashsr.commands._errors import (UsageError, WorkError, add_output_policy, apply_output_policy, check_not_input,
-                                      first_line)
+from flashsr.commands._errors import (UsageError, WorkError, add_output_policy, apply_output_policy, check_device,
+                                      check_not_input, first_line, load_upsampler)
 from flashsr.errors import interrupted_exit_code, stop_signals
 
 VELODYNE_PORT, OUSTER_PORT = 2368, 7502
@@ -137,6 +137,9 @@ def _run(args: argparse.Namespace, stop: stop_signals) -> int:
     if args.pcap is None and args.rate != "realtime":
         raise UsageError("--rate applies to --pcap replays only")
     _check_mcap(args)
+    if args.udp is not None and not 0 <= args.udp <= 65535:
+        raise UsageError(f"--udp {args.udp}: a UDP port is 0-65535 (0: any free port)")
+    check_device(args.device)
     foxglove_at = _endpoint(args.foxglove) if args.foxglove is not None else None
     try:
         from flashsr import live
@@ -171,13 +174,10 @@ def _run(args: argparse.Namespace, stop: stop_signals) -> int:
         from flashsr.sources.velodyne import MODELS
 
         known = get_sensor(MODELS[model].sensor) if MODELS[model].sensor else None
-    from flashsr.infer import Upsampler, model_for
+    from flashsr.infer import model_for
 
     name = args.model or (model_for(known) if known else "bilinear_skip")
-    try:
-        upsampler = Upsampler.load(name, device=args.device)
-    except (FileNotFoundError, ValueError) as e:
-        raise UsageError(f"--model {first_line(e)}") from None
+    upsampler = load_upsampler(name, device=args.device)
     apply_output_policy(upsampler, args)
     if args.compile:
         upsampler.compile()  # compiles in live.run's warm-up, before the receiver starts

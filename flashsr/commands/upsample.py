@@ -170,8 +170,10 @@ def _run_captures(args: argparse.Namespace) -> int:
             dense = upsampler.upsample_batch([r.points for r, _ in pending], sensor=target,
                                              drop_beams=args.drop_beams, mc_samples=args.mc_samples,
                                              max_rel_std=args.max_rel_std, with_std=args.write_std, batch=args.batch)
+            nonlocal written
             for (_, path), points in zip(pending, dense):
                 write_scan(path, points, overwrite=True, confidence=True)
+                written += 1
             bar.update(len(pending))
             pending.clear()
 
@@ -182,13 +184,13 @@ def _run_captures(args: argparse.Namespace) -> int:
                     skipped += 1
                     continue
                 pending.append((rot, path))
-                written += 1
                 if len(pending) == args.batch:
                     flush()
             if pending:
                 flush()
         except CaptureError as e:
-            raise WorkError(f"{first_line(e)}; the rotations before it were written") from None
+            done = f"the {written} rotation(s) before it were written" if written else "nothing was written"
+            raise WorkError(f"{first_line(e)}; {done}") from None
         finally:
             bar.close()
         partial += capture.partial_dropped or 0
