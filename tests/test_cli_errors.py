@@ -470,8 +470,16 @@ def test_stop_signals_raise_in_the_main_thread_and_wait_while_held():
     assert signal.getsignal(signal.SIGTERM) is before
 
 
+def _sigint_as_a_terminal_gives_it() -> None:
+    """In the child before exec: SIGINT unblocked and at its default, as a shell starts a command. A child
+    inherits a blocked or ignored SIGINT from the test process (in the full suite some library thread state left
+    it so: the child then finished every scan and exited 0), and Python installs no KeyboardInterrupt for it."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 #: hard links to one scan: enough that the run outlasts the moment its first output appears by seconds
-N_SCANS = 300
+N_SCANS = 100
 
 
 @pytest.mark.slow
@@ -486,7 +494,8 @@ def test_ctrl_c_ends_with_one_line_and_a_rerun_resumes(tmp_path):
     before = snapshot(src)
     cmd = [sys.executable, "-m", "flashsr.cli", "upsample", str(src), "-o", str(out), "--model", "bilinear_skip",
            "--batch", "1", "--drop-beams", "4"]  # a random cloud has points on every row: a high-res scan
-    child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             preexec_fn=_sigint_as_a_terminal_gives_it)
     deadline = time.monotonic() + 120
     while child.poll() is None and not any(out.glob("*.bin")) and time.monotonic() < deadline:
         time.sleep(0.01)
