@@ -77,6 +77,9 @@ def column_azimuths(sensor: Sensor) -> np.ndarray:
 #: (measured on the real scans of shared/data/real: 0-6 % for the matching sensor, 16-44 % for a VLP-16, Ouster,
 #: nuScenes or HDL-32E scan taken for KITTI's HDL-64E).
 MAX_OUTSIDE_FOV = 0.12
+#: Fewest points of a scan that is judged at all: fewer are no LiDAR rotation (the sparsest real scan in
+#: shared/data/real, a 16-laser VLP-16 one, holds 18,154), and scoring one would weigh a few points like a frame.
+MIN_SCAN_POINTS = 100
 
 
 def outside_fov(points: np.ndarray, sensor: Sensor) -> float:
@@ -93,7 +96,12 @@ def outside_fov(points: np.ndarray, sensor: Sensor) -> float:
 
 def check_sensor_fit(points: np.ndarray, sensor: Sensor, path: "str | Path") -> None:
     """Refuse (:class:`~flashsr.io.ScanFileError`) a scan whose points do not fit ``sensor``'s field of view
-    (:func:`outside_fov` above :data:`MAX_OUTSIDE_FOV`): a scan of another sensor gives numbers without meaning."""
+    (:func:`outside_fov` above :data:`MAX_OUTSIDE_FOV`): a scan of another sensor gives numbers without meaning;
+    and one of fewer than :data:`MIN_SCAN_POINTS` points (an empty array, from the API, passes: it up-samples to
+    nothing)."""
+    if 0 < len(points) < MIN_SCAN_POINTS:
+        raise ScanFileError(path, f"only {len(points)} points: too few for a LiDAR rotation (a scan needs at least "
+                                  f"{MIN_SCAN_POINTS})")
     share = outside_fov(points, sensor)
     if share > MAX_OUTSIDE_FOV:
         rows = sensor.row_elevations_deg()

@@ -219,7 +219,7 @@ ROWS = [
         ("empty", ["bad/empty.bin"], [], "bad/empty.bin: file is empty"),
         ("all-nan", ["bad/nan.bin"], [], "bad/nan.bin: "),
         ("all-inf", ["bad/inf.bin"], [], "bad/inf.bin: "),
-        ("ten-points", ["bad/ten.bin"], [], "bad/ten.bin: "),
+        ("ten-points", ["bad/ten.bin"], [], "bad/ten.bin: only 10 points: too few"),
         ("pcd-header", ["bad/header.pcd"], [], "bad/header.pcd: "),
         ("ply-header", ["bad/header.ply"], [], "bad/header.ply: "),
         ("wrong-columns", ["five.bin"], [], "five.bin: "),
@@ -407,6 +407,16 @@ def test_evaluate_goes_on_after_unreadable_scans(workspace, capsys):
     assert summary["n_frames"] == 6 and sorted(summary["failed"]) == ["drive1/000002.bin", "drive2/000002.bin"]
     rc, _, err = run_cli(EVALUATE + ["--overwrite", "--limit", "2"], capsys)  # --overwrite replaces them
     assert rc == 0 and json.loads((workspace / "e" / "summary.json").read_text())["n_frames"] == 2, err
+
+
+def test_evaluate_does_not_score_a_scan_that_upsample_refuses(workspace, capsys):
+    """A 10-point scan among good ones is refused by evaluate as by upsample, not scored (it used to move the
+    folder's mean MAE from about 1.03 m to 0.77 m)."""
+    scan = np.fromfile(workspace / "data" / "drive1" / "000000.bin", np.float32).reshape(-1, 4)
+    scan[:10].tofile(workspace / "data" / "drive1" / "000002.bin")
+    rc, out, err = run_cli(EVALUATE, capsys)
+    assert rc == 1 and "skipped data/drive1/000002.bin: only 10 points: too few" in out, (out, err)
+    assert sorted(json.loads((workspace / "e" / "summary.json").read_text())["failed"]) == ["drive1/000002.bin"]
 
 
 @pytest.mark.real
