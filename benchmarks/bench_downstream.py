@@ -44,6 +44,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from calibrate_confidence import simulated_sensor  # noqa: E402
+
 from flashsr.data import real_data_root
 from flashsr.infer import KEEP_CONFIDENT, Upsampler, keep_rows
 from flashsr.io import read_scan
@@ -111,7 +114,7 @@ def main() -> None:
           f"{_cpu_name()}; KEEP_CONFIDENT = {KEEP_CONFIDENT}")
     first = Upsampler.load(args.models[0])
     ups = {m: first if i == 0 else Upsampler.load(m, sensor=first.sensor) for i, m in enumerate(args.models)}
-    simulated = "hdl64e-kitti" if first.sensor.name.startswith("kitti") else first.sensor.name
+    simulated = simulated_sensor(first.sensor)
     with tempfile.TemporaryDirectory() as tmp:
         for spec in args.drives:
             name, scans, ref = load_drive(spec, simulated, Path(tmp))

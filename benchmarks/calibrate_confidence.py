@@ -27,13 +27,20 @@ from flashsr.confidence import calibrate
 from flashsr.infer import Upsampler, low_res_input
 from flashsr.models.pretrained import CATALOGUE, shipped_models
 from flashsr.projection import project
+from flashsr.sensors import Sensor
 from flashsr.simulate import simulate_scan
+
+
+def simulated_sensor(sensor: Sensor) -> str:
+    """Name of the sensor whose scans the models of ``sensor`` were trained on: the HDL-64E with its real laser
+    table for the ``kitti-*`` projections, else ``sensor`` itself (built-in or from the sensor tables)."""
+    return "hdl64e-kitti" if sensor.name.startswith("kitti") else sensor.name
 
 
 def samples(up: Upsampler, frames: int, seed: int):
     """``(low, prediction, interpolation, truth)`` range images in metres of ``frames`` simulated scans (module
     docstring)."""
-    simulated = "hdl64e-kitti" if up.sensor.name.startswith("kitti") else up.sensor
+    simulated = simulated_sensor(up.sensor)
     for i in tqdm(range(frames), desc=f"calibrate on {up.sensor.name}", unit="scan", disable=None):
         points = simulate_scan(simulated, seed=seed + i).points
         _, low = low_res_input(points, up.sensor, up.factor, up.offset, drop_beams=up.factor)

@@ -32,14 +32,14 @@ from flashsr.surface import bracket_jump
 
 #: Lower edges of the jump bins (relative jump; the last bin is open above).
 JUMP_EDGES = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0)
-#: Kinds of output pixel (:func:`bracket_kind`) besides the jump bins ``0..len(JUMP_EDGES)-1``.
+#: Kinds of output pixel (:func:`bracket_kind`) besides the jump bins ``0..len(JUMP_EDGES)-1``; ``KINDS`` of them
+#: have a confidence of their own (the jump bins, open, beyond).
 MEASURED, OPEN, BEYOND = -1, len(JUMP_EDGES), len(JUMP_EDGES) + 1
-
+KINDS = BEYOND + 1
 
 #: A prediction *departs* from the strongest interpolation where they differ by more than this share of the
 #: interpolated range (or where only one of them has a return).
 AGREE_TOL = 0.03
-KINDS = len(JUMP_EDGES) + 2
 
 
 @dataclass(frozen=True)

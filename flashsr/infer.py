@@ -49,6 +49,7 @@ from torch import nn
 
 from flashsr.confidence import BEYOND, DEFAULT_TABLE, ConfidenceTable, bracket_kind, departs_from
 from flashsr.errors import UsageError
+from flashsr.io import ScanFileError
 from flashsr.models import create_model, is_learned, list_models
 from flashsr.models.interpolate import BASELINES
 from flashsr.models.mc_dropout import mc_filter, mc_predict
@@ -104,8 +105,6 @@ def check_scan(points: np.ndarray, sensor: Sensor, factor: int, offset: int, dro
     low-res rows), or, without ``drop_beams``, a full-resolution scan of ``sensor`` (over :data:`MAX_OFF_ROWS` of
     its points on the rows the model predicts: up-sampling it would add points where lasers measured).
     :meth:`Upsampler.upsample_batch`, ``flashsr upsample`` and ``flashsr stream`` all check this way."""
-    from flashsr.io import ScanFileError
-
     check_sensor_fit(points, sensor if drop_beams else sensor.low_res(factor, offset), where)
     if not drop_beams and len(points):
         rows = point_rows(points, sensor)
@@ -238,9 +237,7 @@ class Upsampler:
         self.sensor = get_sensor(sensor)
         self.factor = factor or model_upscale(model)
         self.offset, self.amp = offset, amp
-        self.valid_range = None if valid_range is None else check_range(valid_range)
-        self.input_window = input_window
-        keep_threshold(keep)
+        self.valid_range, self.input_window = valid_range, input_window
         self.keep, self.confidence = keep, confidence
         self.encoding = check_encoding(encoding)
         self.edge_filter = edge_filter
@@ -248,6 +245,26 @@ class Upsampler:
         self._interpolation: nn.Module | None = None
         if not 0 <= offset < self.factor:
             raise ValueError(f"need 0 <= offset < factor, got offset={offset}, factor={self.factor}")
+
+    @property
+    def keep(self) -> "str | float":
+        """The output policy (module docstring); checked whenever it is set (:func:`keep_threshold`)."""
+        return self._keep
+
+    @keep.setter
+    def keep(self, value: "str | float") -> None:
+        keep_threshold(value)
+        self._keep = value
+
+    @property
+    def valid_range(self) -> tuple[float, float] | None:
+        """``(min, max)`` metres of emitted predictions, or None (:meth:`output_range`); checked whenever it is
+        set (:func:`check_range`)."""
+        return self._valid_range
+
+    @valid_range.setter
+    def valid_range(self, value: tuple[float, float] | None) -> None:
+        self._valid_range = None if value is None else check_range(value)
 
     @property
     def edge_filter(self) -> float | None:
@@ -356,8 +373,8 @@ class Upsampler:
         name = str(spec)
         if name in shipped_models():
             up = cls.from_checkpoint(weights_path(name), device=device, amp=amp, sensor=sensor)
-            if "confidence" in shipped_models()[name]:
-                up.confidence = ConfidenceTable.from_dict(shipped_models()[name]["confidence"])
+            if (table := shipped_models()[name].get("confidence")) is not None:
+                up.confidence = ConfidenceTable.from_dict(table)
             return up
         if name in BASELINES:
             return cls.from_name(name, device=device, amp=amp, sensor=sensor or DEFAULT_SENSOR)

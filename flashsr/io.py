@@ -237,6 +237,19 @@ def _read_pcd(path: Path) -> np.ndarray:
     return _pick_xyzi(path, flat, table)
 
 
+def xyzi_fields(points: np.ndarray, confidence: bool = False) -> tuple[tuple[str, ...], np.ndarray]:
+    """The fixed fields every sink of a cloud writes: ``("x", "y", "z", "intensity")`` and ``(M, 4)`` float32 from
+    ``points (M, >=3)`` (intensity 0 when absent, extra columns dropped); with ``confidence`` (an up-sampled cloud,
+    whose last column is the confidence) a fifth field ``confidence`` from that column."""
+    names = ("x", "y", "z", "intensity") + ("confidence",) * confidence
+    base = points[:, :-1] if confidence else points
+    out = np.zeros((len(points), len(names)), dtype="<f4")
+    out[:, : min(4, base.shape[1])] = base[:, :4]
+    if confidence:
+        out[:, 4] = points[:, -1]
+    return names, out
+
+
 def _field_names(columns: int, confidence: bool = False) -> list[str]:
     """Names of the columns flashsr writes: x, y, z, intensity, extra0, extra1, ..., and ``confidence`` for the
     last column of an up-sampled cloud (``confidence=True``)."""
@@ -432,10 +445,7 @@ def write_scan(path: "str | Path", points: np.ndarray, *, overwrite: bool = Fals
     names = _field_names(points.shape[1], confidence)
     with atomic_write(path, overwrite=overwrite) as f:
         if kind == ".bin":
-            out = np.zeros((len(points), 4), dtype="<f4")
-            base = points[:, :-1] if confidence else points
-            out[:, : min(4, base.shape[1])] = base[:, :4]
-            f.write(out.tobytes())
+            f.write(np.ascontiguousarray(xyzi_fields(points, confidence)[1][:, :4]).tobytes())
         elif kind == ".npy":
             np.save(f, points)
         elif kind == ".pcd":

@@ -189,16 +189,14 @@ def add_output_policy(p: argparse.ArgumentParser) -> None:
 
 
 def apply_output_policy(upsampler: "Upsampler", args: argparse.Namespace) -> None:
-    """Set ``--keep`` and ``--range`` on ``upsampler``; a value that does not fit is a :class:`UsageError`."""
-    from flashsr.infer import check_range, keep_threshold
-
+    """Set ``--keep`` and ``--range`` on ``upsampler`` (whose setters check them); a value that does not fit is a
+    :class:`UsageError`."""
     try:
-        keep_threshold(args.keep)
+        upsampler.keep = args.keep
     except ValueError as e:
         raise UsageError(f"--keep {args.keep}: {first_line(e)}") from None
-    upsampler.keep = args.keep
     if args.range is not None:
         try:
-            upsampler.valid_range = check_range(args.range)
+            upsampler.valid_range = args.range
         except ValueError as e:
             raise UsageError(f"--range: {first_line(e)}") from None

@@ -19,6 +19,8 @@ from foxglove.channels import PointCloudChannel
 from foxglove.messages import (PackedElementField, PackedElementFieldNumericType, PointCloud, Pose, Quaternion,
                                Timestamp, Vector3)
 
+from flashsr.io import xyzi_fields
+
 DENSE_TOPIC = "/flashsr/points"
 SPARSE_TOPIC = "/flashsr/points_sparse"
 
@@ -35,12 +37,7 @@ def point_cloud(points: np.ndarray, frame_id: str, stamp_s: float, *, confidence
     """A ``foxglove.PointCloud`` of ``points`` ``(N, >=4)`` (x, y, z m, intensity; later columns ignored) stamped
     ``stamp_s`` (s since the epoch); with ``confidence`` (an up-sampled cloud) its last column as a fifth field
     ``confidence``."""
-    names = ("x", "y", "z", "intensity") + ("confidence",) * confidence
-    base = points[:, :-1] if confidence else points
-    data = np.zeros((len(points), len(names)), np.float32)
-    data[:, :min(4, base.shape[1])] = base[:, :4]
-    if confidence:
-        data[:, 4] = points[:, -1]
+    names, data = xyzi_fields(points, confidence)
     sec = int(np.floor(stamp_s))
     nsec = min(int(round((stamp_s - sec) * 1e9)), 999_999_999)
     return PointCloud(timestamp=Timestamp(sec, nsec), frame_id=frame_id,

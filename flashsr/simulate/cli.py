@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from flashsr import __version__
 from flashsr.io import atomic_write, write_scan, write_text_atomic
+from flashsr.odometry import kitti_poses_text
 from flashsr.sensors import get_sensor
 from flashsr.simulate import NoiseConfig, SceneConfig, Simulator, generate_scene
 
@@ -137,9 +138,9 @@ def _complete(bin_path: Path, label_path: Path | None) -> bool:
 
 
 def _kitti_poses(poses: list[np.ndarray]) -> str:
-    """KITTI pose lines (first 3 rows of each 4x4, row-major) relative to the first pose."""
+    """KITTI pose lines (:func:`flashsr.odometry.kitti_poses_text`) relative to the first pose."""
     first = np.linalg.inv(poses[0])
-    return "".join(" ".join(f"{v:.9e}" for v in (first @ p)[:3].ravel()) + "\n" for p in poses)
+    return kitti_poses_text(np.stack([first @ p for p in poses]))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -67,7 +67,7 @@ from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 from rosbags.rosbag2 import Writer as Ros2Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from flashsr.io import ScanFileError, same_path
+from flashsr.io import ScanFileError, same_path, xyzi_fields
 from flashsr.sensors import Sensor, get_sensor
 from flashsr.sources import bag_root, ros2_storage
 
@@ -340,12 +340,7 @@ def points_to_pointcloud2(store, points: np.ndarray, stamp_ns: int, frame_id: st
     intensity float32 from ``points (M, >=3)`` (intensity 0 when absent), height 1, little-endian, dense; with
     ``confidence`` (an up-sampled cloud) the last column of ``points`` as a fifth float32 field ``confidence``."""
     types = store.types
-    names = ("x", "y", "z", "intensity") + ("confidence",) * confidence
-    base = points[:, :-1] if confidence else points
-    pts = np.zeros((len(points), len(names)), dtype="<f4")
-    pts[:, : min(4, base.shape[1])] = base[:, :4]
-    if confidence:
-        pts[:, 4] = points[:, -1]
+    names, pts = xyzi_fields(points, confidence)
     field = types["sensor_msgs/msg/PointField"]
     fields = [field(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate(names)]
     stamp = types["builtin_interfaces/msg/Time"](sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
