@@ -143,7 +143,7 @@ def _run(args: argparse.Namespace, stop: stop_signals) -> int:
     foxglove_at = _endpoint(args.foxglove) if args.foxglove is not None else None
     try:
         from flashsr import live
-        from flashsr.live.publish import Publisher
+        from flashsr.live.publish import Publisher, PublishError
         from flashsr.live.udp import UdpReceiver, lidar_port, read_pcap
     except ImportError as e:
         raise UsageError(f"flashsr stream needs the sensors extra: pip install 'flashsr[sensors]' ({e})") from None
@@ -209,7 +209,11 @@ def _run(args: argparse.Namespace, stop: stop_signals) -> int:
         raise WorkError(f"stream failed: {first_line(e)}") from e
     finally:
         with stop.held():  # a signal now waits until the MCAP file is finished and in place
-            publisher.close()
-            receiver.close()
+            try:
+                publisher.close()
+            except PublishError as e:  # a file-system failure at the end: the MCAP file could not be finished
+                raise WorkError(f"stream failed: {first_line(e)}") from e
+            finally:
+                receiver.close()
     print(f"stream: {stats.summary()}" + (f"; wrote {args.mcap}" if args.mcap else ""))
     return interrupted_exit_code(stats.interrupt) if stats.interrupted else 0

@@ -5,11 +5,19 @@ Each cloud is one message: fields ``x, y, z, intensity`` float32 (16-byte stride
 ``confidence``, 20-byte stride), ``frame_id`` the sensor's,
 ``timestamp`` the rotation stamp, an identity pose. The MCAP file is written to a temporary file beside the
 output and renamed onto it by :meth:`Publisher.close`, so the output path only ever holds a complete file.
+
+A failed MCAP write (a full disk, a file-size limit) is raised by the :meth:`Publisher.publish` that hit it, as
+a :class:`PublishError` naming the file and the cause; the unfinishable temporary file is deleted by
+:meth:`Publisher.close`. foxglove-sdk reports such failures only as log records (logger
+``foxglove.log_sink_set``, "error logging message: McapError(...)"), which the publisher collects while its MCAP
+file is open.
 """
 from __future__ import annotations
 
 import collections
+import logging
 import os
+import re
 import threading
 from pathlib import Path
 
@@ -31,6 +39,26 @@ def _fields(names: tuple[str, ...]) -> list[PackedElementField]:
 
 class PublishError(ValueError):
     """The WebSocket server cannot start (port in use, bad host) or the MCAP output cannot be written."""
+
+
+SINK_LOGGER = "foxglove.log_sink_set"
+
+
+class _SinkErrors(logging.Handler):
+    """Collects foxglove-sdk's reports of failed MCAP writes (their OS error message, e.g. "No space left on
+    device"); other records of that logger are passed on as before."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.reasons: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        text = record.getMessage()
+        if "McapError" not in text:
+            logging.getLogger().handle(record)
+            return
+        found = re.search(r'message: "([^"]+)"', text)
+        self.reasons.append(found.group(1) if found else text.split("McapError", 1)[1].strip("()"))
 
 
 def point_cloud(points: np.ndarray, frame_id: str, stamp_s: float, *, confidence: bool = False) -> PointCloud:
@@ -86,11 +114,13 @@ class Publisher:
                                    f"({reason})") from None
         if self.mcap is not None:
             self._temp = self.mcap.with_name(f".{self.mcap.name}.{os.getpid()}.tmp")
+            self._errors, self._reported = _SinkErrors(), False
             try:
                 self._writer = foxglove.open_mcap(self._temp, allow_overwrite=True, context=self.context)
             except Exception as e:  # noqa: BLE001 - foxglove raises its own error types for I/O problems
                 self.close(keep=False)
                 raise PublishError(f"--mcap {self.mcap}: cannot write ({e})") from None
+            logging.getLogger(SINK_LOGGER).addHandler(self._errors)
         self.dense = PointCloudChannel(DENSE_TOPIC, context=self.context)
         self.sparse = PointCloudChannel(SPARSE_TOPIC, context=self.context) if sparse else None
 
@@ -110,17 +140,35 @@ class Publisher:
         self.dense.log(point_cloud(dense, frame_id, stamp_s, confidence=True))
         if self.sparse is not None:
             self.sparse.log(point_cloud(sparse, frame_id, stamp_s))
+        if self._writer is not None and self._errors.reasons and not self._reported:
+            self._reported = True
+            raise PublishError(f"--mcap {self.mcap}: cannot write ({self._errors.reasons[0]}); the unfinished "
+                               "file is deleted")
 
     def close(self, keep: bool = True) -> None:
         """Finish the MCAP file and move it onto the output (``keep=False``: delete it), stop the server.
-        Safe to call twice."""
-        if self._writer is not None:
-            self._writer.close()
-            self._writer = None
-            if keep:
-                os.replace(self._temp, self.mcap)
-            else:
-                self._temp.unlink(missing_ok=True)
+        Safe to call twice. A file that cannot be finished is deleted, and :class:`PublishError` raised unless
+        :meth:`publish` already raised it."""
+        failed = self._finish_mcap(keep) if self._writer is not None else None
         if self.server is not None:
             self.server.stop()
             self.server = None
+        if failed is not None and not self._reported:
+            self._reported = True
+            raise PublishError(f"--mcap {self.mcap}: cannot finish the file ({failed}); the unfinished file is "
+                               "deleted")
+
+    def _finish_mcap(self, keep: bool) -> str | None:
+        """Close the MCAP writer and rename its file onto the output (delete it if ``not keep`` or it failed);
+        the first write failure, or None."""
+        writer, self._writer = self._writer, None
+        try:
+            writer.close()
+        except RuntimeError as e:  # foxglove's FoxgloveError: the file cannot be finished
+            self._errors.reasons.append(str(e).split(": ", 1)[-1])
+        logging.getLogger(SINK_LOGGER).removeHandler(self._errors)
+        if keep and not self._errors.reasons:
+            os.replace(self._temp, self.mcap)
+            return None
+        self._temp.unlink(missing_ok=True)
+        return self._errors.reasons[0] if keep and self._errors.reasons else None
