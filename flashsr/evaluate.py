@@ -39,8 +39,9 @@ import torch
 from tqdm import tqdm
 
 from flashsr import __version__
-from flashsr.commands._errors import (check_at_least, check_columns, check_device, check_input, check_results_dir,
-                                      first_line, load_capture, load_sensor, load_upsampler)
+from flashsr.commands._errors import (add_threads, check_at_least, check_columns, check_device, check_input,
+                                      check_results_dir, first_line, load_capture, load_sensor, load_upsampler,
+                                      model_threads)
 from flashsr.data import find_scans, load_range_image
 from flashsr.errors import UsageError, WorkError
 from flashsr.infer import Upsampler
@@ -100,6 +101,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--edge-filter", type=float, default=None, metavar="JUMP",
                    help="drop predicted pixels between measured rows whose relative range jump exceeds JUMP (e.g. "
                         "0.5), for every model (the floating-point remedy; default off)")
+    add_threads(p)
 
 
 def predict(upsampler: Upsampler, gt: torch.Tensor, mc_samples: int = 0) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -345,6 +347,11 @@ def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sen
 
 
 def run(args: argparse.Namespace) -> int:
+    with model_threads(args):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     compare = list(BASELINES[:1]) if args.compare is None and args.model else args.compare or []
     models = list(dict.fromkeys(([args.model] if args.model else []) + compare))
     if not models:

@@ -1,9 +1,10 @@
-"""``flashsr stream`` when the file system fails under it: a full disk (here a file-size limit, which fails the
+"""``flashsr stream``'s options (``--loop``, ``--host``, ``--threads``) and the file system failing under it: a full disk (here a file-size limit, which fails the
 MCAP writes the same way without needing a full disk) ends the stream with exit 1, one stderr line naming the MCAP
 file and the OS's reason, and no temporary file; a failure found only when the file is finished is reported the
 same way."""
 from __future__ import annotations
 
+import re
 import resource
 import signal
 import subprocess
@@ -11,7 +12,10 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
+from flashsr.cli import main
+from flashsr.commands.stream import STREAM_THREADS
 from flashsr.live.publish import Publisher, PublishError
 
 pytestmark = pytest.mark.real
@@ -52,4 +56,41 @@ def test_a_file_that_cannot_be_finished_is_deleted_and_raised(tmp_path):
         publisher.close()
     real.close()
     publisher.close()  # safe to call again: nothing more to report
+    assert list(tmp_path.iterdir()) == []
+
+
+def _summary(out: str) -> dict[str, int]:
+    found = re.search(r"frames in (\d+), up-sampled (\d+), .*; (\d+) packets", out)
+    assert found, out
+    return dict(zip(("frames", "upsampled", "packets"), map(int, found.groups())))
+
+
+def test_loop_replays_the_capture_n_times_and_threads_are_restored(real_data, tmp_path, capsys):
+    pcap = str(real_data / "pcap" / "hdl32_example.pcap")
+    before = torch.get_num_threads()
+    runs = {}
+    for loops, threads in ((1, "2"), (3, None)):
+        out = tmp_path / f"loop{loops}.mcap"
+        argv = ["stream", "--pcap", pcap, "--rate", "max", "--policy", "block", "--model", "bilinear_skip",
+                "--mcap", str(out), "--loop", str(loops)] + (["--threads", threads] if threads else [])
+        assert main(argv) == 0
+        captured = capsys.readouterr()
+        assert torch.get_num_threads() == before  # the stream's setting ends with it
+        assert f"({threads or STREAM_THREADS} thread" in captured.err, captured.err
+        runs[loops] = _summary(captured.out)
+    assert runs[3]["packets"] == 3 * runs[1]["packets"] == 3 * 876
+    assert runs[3]["frames"] >= 3 * runs[1]["frames"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--udp", "--loop", "2"], "--loop applies to --pcap replays only"),
+    (["--pcap", "x.pcap", "--loop", "-1"], "--loop must be >= 0, got -1"),
+    (["--pcap", "x.pcap", "--host", "127.0.0.1"], "--host applies to --udp only"),
+    (["--udp", "0", "--host", "192.0.2.1"], "UDP port 2368 on 192.0.2.1: cannot bind"),
+    (["--udp", "--threads", "0"], "--threads must be >= 1, got 0"),
+], ids=["loop-udp", "loop-negative", "host-pcap", "host-not-here", "threads"])
+def test_option_mistakes_are_one_line_exit_2(argv, message, tmp_path, capsys):
+    assert main(["stream", *argv, "--mcap", str(tmp_path / "out.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {message}") and err.count("\n") == 1, err
     assert list(tmp_path.iterdir()) == []

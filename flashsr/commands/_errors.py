@@ -5,9 +5,10 @@ Verbs validate every argument with these first, then compute.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Iterator
 
 from flashsr.errors import UsageError, WorkError  # noqa: F401 - the verbs import both from here
 from flashsr.io import SCAN_SUFFIXES, is_scan_file, same_path
@@ -200,3 +201,28 @@ def apply_output_policy(upsampler: "Upsampler", args: argparse.Namespace) -> Non
             upsampler.valid_range = args.range
         except ValueError as e:
             raise UsageError(f"--range: {first_line(e)}") from None
+
+
+def add_threads(p: argparse.ArgumentParser, default_help: str = "torch's default: one per core") -> None:
+    """``--threads N``: the CPU threads the model's own operations use (``torch.set_num_threads``)."""
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help=f"CPU threads for the model's operations (default: {default_help}; OMP_NUM_THREADS, "
+                        "where set, is kept)")
+
+
+@contextlib.contextmanager
+def model_threads(args: argparse.Namespace, default: int | None = None) -> Iterator[int]:
+    """Run the block with torch's intra-op threads set from ``--threads`` (else ``default``, unless
+    ``OMP_NUM_THREADS`` is set; None: torch's own default), checked >= 1; yields the number in use and restores
+    the previous setting after (verbs run in-process too: tests, the demo)."""
+    import torch
+
+    check_at_least("--threads", args.threads, 1)
+    threads = args.threads or (None if os.environ.get("OMP_NUM_THREADS") else default)
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield torch.get_num_threads()
+    finally:
+        torch.set_num_threads(before)

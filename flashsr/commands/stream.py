@@ -18,14 +18,20 @@ without metadata, unreadable pcap, port in use, output exists, an output that is
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 from pathlib import Path
+from typing import Iterator
 
-from flashsr.commands._errors import (UsageError, WorkError, add_output_policy, apply_output_policy, check_device,
-                                      check_not_input, first_line, load_upsampler)
+from flashsr.commands._errors import (UsageError, WorkError, add_output_policy, add_threads, apply_output_policy,
+                                      check_at_least, check_device, check_not_input, first_line, load_upsampler,
+                                      model_threads)
 from flashsr.errors import interrupted_exit_code, stop_signals
 
 VELODYNE_PORT, OUSTER_PORT = 2368, 7502
+#: The model's threads by default: one. On 2 cores, torch's default of one per core competes with the receive
+#: and decode threads (benchmarks/README.md, "Live streaming").
+STREAM_THREADS = 1
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,6 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         help=f"receive packets on this UDP port, every interface (default {VELODYNE_PORT} "
                              f"Velodyne, {OUSTER_PORT} Ouster)")
     source.add_argument("--pcap", metavar="FILE", help="replay a capture through a loopback UDP port")
+    p.add_argument("--host", default="0.0.0.0", help="--udp: the address to receive on (default: every interface)")
+    p.add_argument("--loop", type=int, default=1, metavar="N",
+                   help="--pcap: replay the capture N times, back to back (0: until stopped)")
     p.add_argument("--sensor", default=None,
                    help="Velodyne model (vlp16, hdl32e, vlp32c, ...; default: from the packets) or 'ouster' "
                         "(any os* name; the layout comes from --metadata)")
@@ -56,6 +65,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "each rotation runs faster (benchmarks/README.md)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --mcap file")
     add_output_policy(p)
+    add_threads(p, f"{STREAM_THREADS}, measured to keep up with a 10 Hz sensor on 2 cores while the packets are "
+                   "decoded (benchmarks/README.md)")
     p.add_argument("-v", "--verbose", action="store_true", help="one line per published frame on stderr")
 
 
@@ -127,15 +138,36 @@ def _check_mcap(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    with stop_signals() as stop:  # SIGTERM and SIGHUP stop the stream as Ctrl-C does
-        return _run(args, stop)
+    with stop_signals() as stop, model_threads(args, STREAM_THREADS) as threads:  # SIGTERM, SIGHUP: as Ctrl-C
+        return _run(args, stop, threads)
 
 
-def _run(args: argparse.Namespace, stop: stop_signals) -> int:
+def _looped(pcap: str, port: int, loops: int) -> Iterator[tuple[float, bytes]]:
+    """The capture's ``(time s, payload)`` packets ``loops`` times (0: forever), each pass shifted in time to
+    start one packet interval after the previous one ended, so a real-time replay keeps the sensor's rate."""
+    from flashsr.live.udp import read_pcap
+
+    shift, passes = 0.0, itertools.count() if loops == 0 else range(loops)
+    for _ in passes:
+        first = last = interval = None
+        for stamp, data in read_pcap(pcap, port):
+            if last is not None:
+                interval = stamp - last
+            first, last = stamp if first is None else first, stamp
+            yield stamp + shift, data
+        if first is None:
+            return
+        shift += last - first + (interval or 0.0)
+
+
+def _run(args: argparse.Namespace, stop: stop_signals, threads: int) -> int:
     if args.mcap is None and args.foxglove is None:
         raise UsageError("nowhere to publish: give --foxglove [HOST:]PORT and/or --mcap OUT")
-    if args.pcap is None and args.rate != "realtime":
-        raise UsageError("--rate applies to --pcap replays only")
+    if args.pcap is None and (args.rate != "realtime" or args.loop != 1):
+        raise UsageError(f"{'--rate' if args.rate != 'realtime' else '--loop'} applies to --pcap replays only")
+    if args.pcap is not None and args.host != "0.0.0.0":
+        raise UsageError("--host applies to --udp only (a --pcap replay is received on 127.0.0.1)")
+    check_at_least("--loop", args.loop, 0)
     _check_mcap(args)
     if args.udp is not None and not 0 <= args.udp <= 65535:
         raise UsageError(f"--udp {args.udp}: a UDP port is 0-65535 (0: any free port)")
@@ -144,7 +176,7 @@ def _run(args: argparse.Namespace, stop: stop_signals) -> int:
     try:
         from flashsr import live
         from flashsr.live.publish import Publisher, PublishError
-        from flashsr.live.udp import UdpReceiver, lidar_port, read_pcap
+        from flashsr.live.udp import UdpReceiver, lidar_port
     except ImportError as e:
         raise UsageError(f"flashsr stream needs the sensors extra: pip install 'flashsr[sensors]' ({e})") from None
     if args.pcap is not None:
@@ -186,7 +218,7 @@ def _run(args: argparse.Namespace, stop: stop_signals) -> int:
         if args.pcap is not None:
             receiver = UdpReceiver(0, "127.0.0.1", end_on_empty=True)
         else:
-            receiver = UdpReceiver(args.udp or default_port)
+            receiver = UdpReceiver(args.udp or default_port, args.host)
     except ValueError as e:
         raise UsageError(first_line(e)) from None
     try:
@@ -194,16 +226,17 @@ def _run(args: argparse.Namespace, stop: stop_signals) -> int:
     except ValueError as e:
         receiver.close()
         raise UsageError(first_line(e)) from None
-    source = (f"replaying {args.pcap} ({args.rate}) via UDP 127.0.0.1:{receiver.port}" if args.pcap
-              else f"receiving {family} packets on UDP port {receiver.port}")
+    loops = "" if args.loop == 1 else f", {args.loop or 'endless'} loops"
+    source = (f"replaying {args.pcap} ({args.rate}{loops}) via UDP 127.0.0.1:{receiver.port}" if args.pcap
+              else f"receiving {family} packets on UDP {args.host}:{receiver.port}")
     sinks = ([f"Foxglove ws://{foxglove_at[0]}:{publisher.port}"] if foxglove_at else []) + (
         [f"MCAP {args.mcap}"] if args.mcap else [])
-    print(f"stream: {source}; model {name}; publishing to {', '.join(sinks)}; "
-          "Ctrl-C (or SIGTERM) to stop", file=sys.stderr)
+    print(f"stream: {source}; model {name} ({threads} thread{'s' * (threads > 1)}); publishing to "
+          f"{', '.join(sinks)}; Ctrl-C (or SIGTERM) to stop", file=sys.stderr)
     on_frame = (lambda frame: print(frame.line(), file=sys.stderr)) if args.verbose else None
     try:
         stats = live.run(receiver, decode, upsampler, publisher, policy=args.policy, frame_id=args.frame_id,
-                         replay_packets=read_pcap(args.pcap, port) if args.pcap else None,
+                         replay_packets=_looped(args.pcap, port, args.loop) if args.pcap else None,
                          realtime=args.rate == "realtime", on_frame=on_frame)
     except Exception as e:  # noqa: BLE001 - a failed stream is one line; what was published is kept
         raise WorkError(f"stream failed: {first_line(e)}") from e

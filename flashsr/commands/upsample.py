@@ -15,9 +15,9 @@ import numpy as np
 from tqdm import tqdm
 
 from flashsr.batch import BatchReport, plan_outputs, upsample_files
-from flashsr.commands._errors import (UsageError, WorkError, add_output_policy, apply_output_policy, check_at_least,
-                                      check_columns, check_device, check_out_dir, first_line, load_capture,
-                                      load_sensor, load_upsampler, one_line)
+from flashsr.commands._errors import (UsageError, WorkError, add_output_policy, add_threads, apply_output_policy,
+                                      check_at_least, check_columns, check_device, check_out_dir, first_line,
+                                      load_capture, load_sensor, load_upsampler, model_threads, one_line)
 from flashsr.infer import SensorMismatch, Upsampler, target_sensor
 from flashsr.io import output_name, write_scan
 from flashsr.models.mc_dropout import dropout_layers
@@ -61,6 +61,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--topic", default=None, help="ROS bag input: the cloud topic (PointCloud2, VelodyneScan or "
                                                  "Ouster packets; default: the bag's only one)")
     add_output_policy(p)
+    add_threads(p)
     p.add_argument("--out-topic", default=None, help="ROS bag input: topic of the up-sampled clouds (default "
                                                      "<topic>_upsampled, <namespace>/flashsr/points for packets)")
 
@@ -69,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
     kinds = {_kind(p) for p in args.inputs}
     if len(kinds) > 1:
         raise UsageError("give scan files/folders, sensor captures (.pcap) and ROS bags in separate runs")
-    return {"bag": _run_bag, "capture": _run_captures, "scans": _run_scans}[kinds.pop()](args)
+    with model_threads(args):
+        return {"bag": _run_bag, "capture": _run_captures, "scans": _run_scans}[kinds.pop()](args)
 
 
 def _kind(path: str) -> str:
