@@ -49,6 +49,7 @@ import torch
 from flashsr.errors import UsageError, WorkError
 from flashsr.export import example_input, ort_session, to_onnx
 from flashsr.flops import count_flops, matmul_peak_gflops
+from flashsr.hardware import FAST_PRECISION_FLAGS, cpu_features
 from flashsr.io import write_text_atomic
 from flashsr.models import create_model, list_models
 from flashsr.models.mc_dropout import mc_predict
@@ -106,21 +107,6 @@ def machine_info(device: torch.device) -> dict[str, Any]:
         "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu,
         "cuda": torch.version.cuda if device.type == "cuda" else None,
     }
-
-
-#: CPU features that decide which reduced-precision mode can be fast: AMX tiles (bf16, int8), AVX-512 bf16 and
-#: VNNI (int8 dot products); without them bf16 autocast and int8 run emulated, slower than float32.
-FAST_PRECISION_FLAGS = ("amx_bf16", "amx_int8", "avx512_bf16", "avx512_vnni", "avx_vnni", "avx512f", "avx2")
-
-
-def cpu_features() -> list[str]:
-    """Which of :data:`FAST_PRECISION_FLAGS` this CPU has (``/proc/cpuinfo`` flags; empty where unknown)."""
-    try:
-        flags = next(line.split(":", 1)[1].split() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                     if line.startswith("flags"))
-    except (OSError, StopIteration):
-        return []
-    return [f for f in FAST_PRECISION_FLAGS if f in flags]
 
 
 # --- memory and timing ---------------------------------------------------------------------------------------

@@ -81,7 +81,7 @@ def test_int8_mode_quantises_the_linear_layers(tmp_path, capsys):
                  "--json", str(out)]) == 0
     data = json.loads(out.read_text())
     assert set(data["machine"]["peak_gflops"]) == {"float32", "bfloat16", "int8"}
-    from flashsr.bench import FAST_PRECISION_FLAGS
+    from flashsr.hardware import FAST_PRECISION_FLAGS
 
     assert set(data["machine"]["cpu_features"]) <= set(FAST_PRECISION_FLAGS)  # whether AMX / VNNI are there
     fractions = {r["mode"]: r["peak_fraction"] for r in data["results"]}

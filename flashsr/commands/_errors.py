@@ -226,3 +226,23 @@ def model_threads(args: argparse.Namespace, default: int | None = None) -> Itera
         yield torch.get_num_threads()
     finally:
         torch.set_num_threads(before)
+
+
+def add_amp(p: argparse.ArgumentParser) -> None:
+    """``--amp [auto|on|off]``: autocast the model (:mod:`flashsr.precision`)."""
+    p.add_argument("--amp", nargs="?", const="on", default="auto", choices=["auto", "on", "off"],
+                   help="autocast (bfloat16 on CPU, float16 on CUDA): auto (default) measures at load time and "
+                        "uses it only where the hardware does it natively, it is faster for this model and it "
+                        "predicts within 1 cm of float32; --amp alone: on")
+
+
+def apply_amp(upsampler: "Upsampler", args: argparse.Namespace) -> str | None:
+    """Set ``upsampler.amp`` from ``--amp``; with ``auto`` returns the measured decision's reason when it timed
+    anything (None where reduced precision is emulated, so nothing was measured)."""
+    if args.amp != "auto":
+        upsampler.amp = args.amp == "on"
+        return None
+    from flashsr.precision import choose_amp
+
+    choice = choose_amp(upsampler)
+    return choice.reason if "emulated" not in choice.reason else None

@@ -23,9 +23,9 @@ import sys
 from pathlib import Path
 from typing import Iterator
 
-from flashsr.commands._errors import (UsageError, WorkError, add_output_policy, add_threads, apply_output_policy,
-                                      check_at_least, check_device, check_not_input, first_line, load_upsampler,
-                                      model_threads)
+from flashsr.commands._errors import (UsageError, WorkError, add_amp, add_output_policy, add_threads, apply_amp,
+                                      apply_output_policy, check_at_least, check_device, check_not_input,
+                                      first_line, load_upsampler, model_threads)
 from flashsr.errors import interrupted_exit_code, stop_signals
 
 VELODYNE_PORT, OUSTER_PORT = 2368, 7502
@@ -65,6 +65,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "each rotation runs faster (benchmarks/README.md)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --mcap file")
     add_output_policy(p)
+    add_amp(p)
     add_threads(p, f"{STREAM_THREADS}, measured to keep up with a 10 Hz sensor on 2 cores while the packets are "
                    "decoded (benchmarks/README.md)")
     p.add_argument("-v", "--verbose", action="store_true", help="one line per published frame on stderr")
@@ -211,6 +212,7 @@ def _run(args: argparse.Namespace, stop: stop_signals, threads: int) -> int:
     name = args.model or (model_for(known) if known else "bilinear_skip")
     upsampler = load_upsampler(name, device=args.device)
     apply_output_policy(upsampler, args)
+    apply_amp(upsampler, args)
     if args.compile:
         upsampler.compile()  # compiles in live.run's warm-up, before the receiver starts
     default_port = OUSTER_PORT if family == "ouster" else VELODYNE_PORT
@@ -226,12 +228,13 @@ def _run(args: argparse.Namespace, stop: stop_signals, threads: int) -> int:
     except ValueError as e:
         receiver.close()
         raise UsageError(first_line(e)) from None
+    precision = ("bf16" if upsampler.device.type == "cpu" else "fp16") if upsampler.amp else "float32"
     loops = "" if args.loop == 1 else f", {args.loop or 'endless'} loops"
     source = (f"replaying {args.pcap} ({args.rate}{loops}) via UDP 127.0.0.1:{receiver.port}" if args.pcap
               else f"receiving {family} packets on UDP {args.host}:{receiver.port}")
     sinks = ([f"Foxglove ws://{foxglove_at[0]}:{publisher.port}"] if foxglove_at else []) + (
         [f"MCAP {args.mcap}"] if args.mcap else [])
-    print(f"stream: {source}; model {name} ({threads} thread{'s' * (threads > 1)}); publishing to "
+    print(f"stream: {source}; model {name} ({threads} thread{'s' * (threads > 1)}, {precision}); publishing to "
           f"{', '.join(sinks)}; Ctrl-C (or SIGTERM) to stop", file=sys.stderr)
     on_frame = (lambda frame: print(frame.line(), file=sys.stderr)) if args.verbose else None
     try:

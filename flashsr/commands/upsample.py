@@ -8,6 +8,7 @@ does not fit, or every scan to do refused on reading: unreadable or not a scan o
 (``--overwrite`` redoes them, never over an input).
 """
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,9 +16,10 @@ import numpy as np
 from tqdm import tqdm
 
 from flashsr.batch import BatchReport, plan_outputs, upsample_files
-from flashsr.commands._errors import (UsageError, WorkError, add_output_policy, add_threads, apply_output_policy,
-                                      check_at_least, check_columns, check_device, check_out_dir, first_line,
-                                      load_capture, load_sensor, load_upsampler, model_threads, one_line)
+from flashsr.commands._errors import (UsageError, WorkError, add_amp, add_output_policy, add_threads, apply_amp,
+                                      apply_output_policy, check_at_least, check_columns, check_device,
+                                      check_out_dir, first_line, load_capture, load_sensor, load_upsampler,
+                                      model_threads, one_line)
 from flashsr.infer import SensorMismatch, Upsampler, target_sensor
 from flashsr.io import output_name, write_scan
 from flashsr.models.mc_dropout import dropout_layers
@@ -47,7 +49,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="inputs are high-res: keep rows 0::K first (to score against the original); K is the "
                         "model's factor")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
-    p.add_argument("--amp", action="store_true", help="autocast (float16 on CUDA, bfloat16 on CPU)")
+    add_amp(p)
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the model: the first batch compiles (tens of seconds on a small CPU), the "
                         "rest run faster; for folders and captures, not single scans")
@@ -93,8 +95,10 @@ def _check_options(args: argparse.Namespace) -> None:
 
 def _load(args: argparse.Namespace, sensor: "Sensor | None") -> Upsampler:
     """The model, refused (:class:`UsageError`) when ``--drop-beams`` or ``--mc-samples`` does not fit it."""
-    upsampler = load_upsampler(args.model, device=args.device, amp=args.amp, sensor=sensor)
+    upsampler = load_upsampler(args.model, device=args.device, sensor=sensor)
     apply_output_policy(upsampler, args)
+    if (measured := apply_amp(upsampler, args)) is not None:
+        print(f"precision: {measured}", file=sys.stderr)
     if args.compile:
         upsampler.compile()
     if args.drop_beams is not None and args.drop_beams != upsampler.factor:

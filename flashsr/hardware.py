@@ -1,0 +1,26 @@
+"""What this machine's CPU can do fast: the instruction-set flags that decide whether reduced precision is native
+(AMX tiles, AVX-512 bf16, VNNI) or emulated, slower than float32."""
+from __future__ import annotations
+
+from pathlib import Path
+
+#: CPU features that decide which reduced-precision mode can be fast: AMX tiles (bf16, int8), AVX-512 bf16 and
+#: VNNI (int8 dot products); without them bf16 autocast and int8 run emulated, slower than float32.
+FAST_PRECISION_FLAGS = ("amx_bf16", "amx_int8", "avx512_bf16", "avx512_vnni", "avx_vnni", "avx512f", "avx2")
+#: The flags under which bf16 matrix products run natively.
+NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def cpu_features(cpuinfo: "str | Path" = "/proc/cpuinfo") -> list[str]:
+    """Which of :data:`FAST_PRECISION_FLAGS` this CPU has (``/proc/cpuinfo`` flags; empty where unknown)."""
+    try:
+        flags = next(line.split(":", 1)[1].split() for line in Path(cpuinfo).read_text().splitlines()
+                     if line.startswith("flags"))
+    except (OSError, StopIteration):
+        return []
+    return [f for f in FAST_PRECISION_FLAGS if f in flags]
+
+
+def native_bf16(features: "list[str] | None" = None) -> bool:
+    """Whether bf16 runs natively on this CPU (AMX or AVX-512 bf16), from ``features`` (default: this CPU's)."""
+    return any(f in NATIVE_BF16_FLAGS for f in (cpu_features() if features is None else features))
