@@ -563,10 +563,15 @@ def on_rows(model_out: torch.Tensor, offset: int) -> torch.Tensor:
     return out
 
 
+def kept_rows(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0) -> np.ndarray:
+    """``(N,)`` bool: the points of a high-res scan whose ``sensor`` row is in ``offset::factor``."""
+    rows = point_rows(points, sensor)
+    return (rows >= 0) & (rows % factor == offset)
+
+
 def keep_rows(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0) -> np.ndarray:
     """The points ``(N, C)`` of a high-res scan whose ``sensor`` row is in ``offset::factor`` (a low-res scan)."""
-    rows = point_rows(points, sensor)
-    return points[(rows >= 0) & (rows % factor == offset)]
+    return points[kept_rows(points, sensor, factor, offset)]
 
 
 def low_res_input(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0,

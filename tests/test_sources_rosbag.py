@@ -93,7 +93,7 @@ def test_real_header_stamps_and_frames(bags: Path):
 @pytest.mark.real
 def test_ouster_packets_decode_to_one_frame(bags: Path):
     (cloud,) = rb.iter_clouds(bags / "ouster_sdk_os0-128_512x10_raw.bag")
-    assert cloud.frame_id == "os_lidar" and cloud.ring.max() < 128
+    assert cloud.frame_id == "os_sensor" and cloud.ring.max() < 128
     assert 10_000 < len(cloud.points) <= 128 * 512
     assert np.isfinite(cloud.points).all() and np.linalg.norm(cloud.points[:, :3], axis=1).min() > 0
 

@@ -20,11 +20,12 @@ from flashsr.commands._errors import (UsageError, WorkError, add_amp, add_output
                                       apply_output_policy, check_at_least, check_columns, check_device,
                                       check_out_dir, first_line, load_capture, load_sensor, load_upsampler,
                                       model_threads, one_line)
-from flashsr.infer import SensorMismatch, Upsampler, target_sensor
-from flashsr.io import output_name, write_scan
+from flashsr.infer import SensorMismatch, Upsampler, kept_rows, target_sensor
+from flashsr.io import ScanFileError, output_name, write_scan
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.sensors import Sensor
 from flashsr.sources import CaptureError, is_bag, is_capture, rotation_name
+from flashsr.sources.driver_fields import DenseCloud, dense_fields
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -64,6 +65,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                                  "Ouster packets; default: the bag's only one)")
     add_output_policy(p)
     add_threads(p)
+    p.add_argument("--organized", action="store_true",
+                   help="ROS bag input: write organised clouds (height = the dense layout's rows, NaN where empty), "
+                        "as ouster-ros does; default unorganised, as velodyne_pointcloud")
     p.add_argument("--out-topic", default=None, help="ROS bag input: topic of the up-sampled clouds (default "
                                                      "<topic>_upsampled, <namespace>/flashsr/points for packets)")
 
@@ -72,6 +76,8 @@ def run(args: argparse.Namespace) -> int:
     kinds = {_kind(p) for p in args.inputs}
     if len(kinds) > 1:
         raise UsageError("give scan files/folders, sensor captures (.pcap) and ROS bags in separate runs")
+    if args.organized and kinds != {"bag"}:
+        raise UsageError("--organized applies to ROS bag inputs only (their PointCloud2 output)")
     with model_threads(args):
         return {"bag": _run_bag, "capture": _run_captures, "scans": _run_scans}[kinds.pop()](args)
 
@@ -222,23 +228,38 @@ def _run_bag(args: argparse.Namespace) -> int:
     src, dst = args.inputs[0], args.out
     sensor = load_sensor(args.sensor) if args.sensor else None
     try:
-        if sensor is None and not rosbag.beam_layout_known(src, args.topic):
+        rings = rosbag.beam_layout_known(src, args.topic)
+        if sensor is None and not rings:
             raise rosbag.BagError(src, f"{args.topic or 'the cloud topic'} has PointCloud2 clouds without a ring "
                                        "field (e.g. Luminar: forward-facing, unorganised); flashsr has no beam table "
                                        "for such a sensor: pass --sensor FILE.yaml describing the high-res layout")
+        if args.organized and not rings:
+            raise rosbag.BagError(src, "--organized needs clouds with a ring field; these have none")
     except ValueError as e:
         raise UsageError(first_line(e)) from None
     upsampler = _load(args, sensor)
 
-    def upsample(cloud) -> "np.ndarray":
-        target = _target(upsampler, cloud.sensor, args) if cloud.sensor else sensor
-        return upsampler.upsample(cloud.points, sensor=target, drop_beams=args.drop_beams,
-                                  mc_samples=args.mc_samples, max_rel_std=args.max_rel_std)
+    def upsample(cloud: "rosbag.BagCloud") -> "np.ndarray | DenseCloud":
+        target = _target(upsampler, cloud.sensor, args) if cloud.sensor else sensor or upsampler.sensor
+        try:
+            dense = upsampler.upsample(cloud.points, sensor=target, drop_beams=args.drop_beams,
+                                       mc_samples=args.mc_samples, max_rel_std=args.max_rel_std)
+        except ScanFileError as e:  # the cloud does not fit (another sensor's, a high-res one without drop_beams)
+            where = f"cloud {cloud.index} of {args.topic or 'its cloud topic'}"
+            raise rosbag.BagError(src, f"{where}: {e.problem}") from None
+        if cloud.ring is None:
+            return dense
+        measured = (np.ones(len(cloud.points), bool) if args.drop_beams is None
+                    else kept_rows(cloud.points, target, upsampler.factor, upsampler.offset))
+        return dense_fields(dense, int(measured.sum()), cloud.ring[measured],
+                            None if cloud.time_s is None else cloud.time_s[measured], target, upsampler.factor,
+                            upsampler.offset, high_res_input=args.drop_beams is not None)
 
     try:
         with tqdm(total=rosbag.message_count(src), unit="msg", desc="upsample", disable=None) as bar:
             report = rosbag.write_upsampled_bag(src, dst, args.topic, upsample, args.out_topic,
-                                                overwrite=args.overwrite, on_progress=bar.update)
+                                                overwrite=args.overwrite, on_progress=bar.update,
+                                                organised=args.organized)
     except (FileExistsError, ValueError) as e:
         raise UsageError(first_line(e)) from None
     print(f"written {report.path}: {report.messages} messages copied, {report.clouds} clouds up-sampled onto "

@@ -16,8 +16,9 @@ without its ``metadata.yaml``). Readable topics, one cloud per message (Ouster: 
 - ``ouster_ros/PacketMsg`` (also ``ouster_sensor_msgs/PacketMsg``) lidar packets, decoded by
   :func:`flashsr.sources.ouster.decode_packets` with the metadata JSON of the bag's ``std_msgs/String`` topic whose
   name ends in ``metadata`` (the one beside the packet topic first). PacketMsg has no header: a frame's cloud gets
-  the bag time of the packet after which the decoder returned it, as stamp and bag time, and frame ``os_lidar``
-  (ouster-ros' default lidar frame). Topics with ``imu`` in the name are IMU packets and not offered.
+  the bag time of the packet after which the decoder returned it, as stamp and bag time, and frame ``os_sensor``
+  (ouster-ros' sensor frame: the decoder's ``XYZLut`` applies the metadata's lidar-to-sensor transform, so the
+  points are in that frame, not in ``os_lidar``; tested against ouster-sdk on the shared bag). Topics with ``imu`` in the name are IMU packets and not offered.
 
 ROS 2 bags from before Iron carry no message definitions; the ``velodyne_msgs`` and Ouster packet types are
 registered on top of the Humble types here, so they decode without ROS.
@@ -25,8 +26,10 @@ registered on top of the Humble types here, so they decode without ROS.
 Writing (:func:`write_upsampled_bag`): a new bag of the input's format (ROS 1 -> ROS 1, sqlite3 -> sqlite3, MCAP ->
 MCAP) holding every original connection and message unchanged (raw bytes, bag timestamps, QoS/caller id/latching;
 ROS 1 chunk and ROS 2 message compression kept; ROS 2 metadata written as version 8; MCAP ``publish_time`` = bag
-time), plus one ``sensor_msgs/PointCloud2`` per cloud (fields x, y, z, intensity float32, unorganised,
-little-endian) with the source message's header stamp and frame_id, right after its source message (same bag
+time), plus one ``sensor_msgs/PointCloud2`` per cloud (fields x, y, z, intensity, confidence float32, then
+``ring`` uint16 and ``time`` float32 s from the rotation's start where the up-sampler gives them
+(:mod:`flashsr.sources.driver_fields`); unorganised, or organised with ``organised=True``; little-endian) with the
+source message's header stamp and frame_id, right after its source message (same bag
 time). ``upsample_fn`` gets each :class:`BagCloud`. Output topic: ``<topic>_upsampled``
 for PointCloud2 topics; for packet topics ``<namespace>/flashsr/points`` (``/velodyne_packets`` ->
 ``/flashsr/points``, ``/os_node0/lidar_packets`` -> ``/os_node0/flashsr/points``), so that two lidars in one bag get
@@ -68,6 +71,7 @@ from rosbags.rosbag2 import Writer as Ros2Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from flashsr.io import ScanFileError, same_path, xyzi_fields
+from flashsr.sources.driver_fields import DenseCloud, organise
 from flashsr.sensors import Sensor, get_sensor
 from flashsr.sources import bag_root, ros2_storage
 
@@ -83,7 +87,7 @@ _EXTRA_TYPES = {
     "velodyne_msgs/msg/VelodynePacket": "builtin_interfaces/Time stamp\nuint8[1206] data\n",
     **{name: "uint8[] buf\n" for name in OUSTER_PACKETS},
 }
-_OUSTER_FRAME = "os_lidar"
+_OUSTER_FRAME = "os_sensor"
 _DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}  # sensor_msgs/PointField
 _INTENSITY = ("intensity", "reflectivity", "i")
 _RING = ("ring", "channel")
@@ -335,22 +339,61 @@ def _cloud_from_pointcloud2(msg, where: str, timestamp_ns: int, index: int) -> B
 
 
 def points_to_pointcloud2(store, points: np.ndarray, stamp_ns: int, frame_id: str, seq: int = 0, *,
-                          confidence: bool = False):
+                          confidence: bool = False, ring: np.ndarray | None = None, time_s: np.ndarray | None = None,
+                          height: int = 1):
     """A ``sensor_msgs/msg/PointCloud2`` of ``store``'s flavour (ROS 1 headers get ``seq``): fields x, y, z,
-    intensity float32 from ``points (M, >=3)`` (intensity 0 when absent), height 1, little-endian, dense; with
-    ``confidence`` (an up-sampled cloud) the last column of ``points`` as a fifth float32 field ``confidence``."""
+    intensity float32 from ``points (M, >=3)`` (intensity 0 when absent), little-endian; with ``confidence`` (an
+    up-sampled cloud) the last column of ``points`` as a fifth float32 field ``confidence``; then ``ring`` uint16
+    and ``time`` float32 (s from the rotation's start) where given, as velodyne_pointcloud and ouster-ros publish
+    them. ``height > 1``: organised, ``M = height * width`` points in row-major order, NaN where empty (not
+    dense)."""
     types = store.types
     names, pts = xyzi_fields(points, confidence)
+    layout = [(n, "<f4", 4 * i) for i, n in enumerate(names)]
+    end = 4 * len(names)
+    if ring is not None:
+        layout.append(("ring", "<u2", end))
+        end += 4  # 2 bytes of padding keep the next field aligned
+    if time_s is not None:
+        layout.append(("time", "<f4", end))
+        end += 4
+    record = np.zeros(len(pts), np.dtype({"names": [n for n, _, _ in layout], "formats": [f for _, f, _ in layout],
+                                          "offsets": [o for _, _, o in layout], "itemsize": end}))
+    for i, n in enumerate(names):
+        record[n] = pts[:, i]
+    if ring is not None:
+        record["ring"] = ring
+    if time_s is not None:
+        record["time"] = time_s
     field = types["sensor_msgs/msg/PointField"]
-    fields = [field(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate(names)]
+    datatype = {"<f4": 7, "<u2": 4}
+    fields = [field(name=n, offset=o, datatype=datatype[f], count=1) for n, f, o in layout]
     stamp = types["builtin_interfaces/msg/Time"](sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
     header_type = types["std_msgs/msg/Header"]
     extra = {"seq": seq} if "seq" in header_type.__dataclass_fields__ else {}
     header = header_type(stamp=stamp, frame_id=frame_id, **extra)
-    step = 4 * len(names)
-    return types[POINTCLOUD2](header=header, height=1, width=len(pts), fields=fields, is_bigendian=False,
-                              point_step=step, row_step=step * len(pts), data=pts.view(np.uint8).reshape(-1),
-                              is_dense=True)
+    if len(pts) % height:
+        raise ValueError(f"an organised cloud of height {height} needs a multiple of {height} points, got {len(pts)}")
+    width = len(pts) // height
+    return types[POINTCLOUD2](header=header, height=height, width=width, fields=fields, is_bigendian=False,
+                              point_step=end, row_step=end * width, data=record.view(np.uint8).reshape(-1),
+                              is_dense=height == 1)
+
+
+def dense_message(store, dense: "np.ndarray | DenseCloud", cloud: "BagCloud", *, organised: bool = False):
+    """The PointCloud2 of one up-sampled cloud: ``dense`` an array (x, y, z, intensity, ..., confidence) or a
+    :class:`~flashsr.sources.driver_fields.DenseCloud` (adds ``ring`` and ``time``, and with ``organised`` the
+    dense layout's rows as height); header stamp, frame and seq of the source ``cloud``."""
+    if isinstance(dense, np.ndarray):
+        if organised:
+            raise ValueError("an organised cloud needs the dense layout (a DenseCloud)")
+        return points_to_pointcloud2(store, dense, cloud.stamp_ns, cloud.frame_id, cloud.seq, confidence=True)
+    if organised:
+        points, times, ring = organise(dense)
+        return points_to_pointcloud2(store, points, cloud.stamp_ns, cloud.frame_id, cloud.seq, confidence=True,
+                                     ring=ring, time_s=times, height=dense.rows)
+    return points_to_pointcloud2(store, dense.points, cloud.stamp_ns, cloud.frame_id, cloud.seq, confidence=True,
+                                 ring=dense.ring, time_s=dense.time_s)
 
 
 # --- packets ------------------------------------------------------------------------------------------------------
@@ -621,8 +664,9 @@ def _replace(stage: Path, dst: Path, tmpdir: Path) -> None:
 
 
 def write_upsampled_bag(src: "str | Path", dst: "str | Path", topic: str | None,
-                        upsample_fn: Callable[["BagCloud"], np.ndarray], out_topic: str | None = None, *,
-                        overwrite: bool = False, on_progress: Callable[[int], None] | None = None) -> BagReport:
+                        upsample_fn: Callable[["BagCloud"], "np.ndarray | DenseCloud"], out_topic: str | None = None,
+                        *, overwrite: bool = False, on_progress: Callable[[int], None] | None = None,
+                        organised: bool = False) -> BagReport:
     """Copy bag ``src`` to ``dst`` (same format) with the up-sampled clouds of ``topic`` added as PointCloud2.
 
     Args:
@@ -631,7 +675,9 @@ def write_upsampled_bag(src: "str | Path", dst: "str | Path", topic: str | None,
             contains it or lies inside it, and when it exists without ``overwrite``.
         topic: the cloud topic (None: the bag's only supported one).
         upsample_fn: a :class:`BagCloud` (``points`` ``(N, 4)`` float32 x, y, z (m), intensity; ``sensor`` where
-            the packets say it) -> ``(M, >=3)`` points (m; column 3 = intensity), e.g. ``lambda c: c.points``.
+            the packets say it) -> ``(M, >=3)`` points (m; column 3 = intensity, the last the confidence), or a
+            :class:`~flashsr.sources.driver_fields.DenseCloud` (adds ``ring`` and ``time`` fields).
+        organised: write organised clouds (height = the dense layout's rows; needs DenseCloud results).
         out_topic: the topic of the new clouds (default :func:`default_out_topic`); must not exist in ``src``.
         on_progress: called with 1 after each message copied (a tqdm bar's ``update``).
 
@@ -653,7 +699,7 @@ def write_upsampled_bag(src: "str | Path", dst: "str | Path", topic: str | None,
         tmpdir = Path(tempfile.mkdtemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent))
         try:
             report = _copy(src, reader, _WRITERS[fmt](tmpdir / dst.name, reader), topic, out_topic, upsample_fn,
-                           on_progress)
+                           on_progress, organised)
             _replace(tmpdir / dst.name, dst, tmpdir)
         finally:
             shutil.rmtree(tmpdir, ignore_errors=True)
@@ -664,7 +710,8 @@ def write_upsampled_bag(src: "str | Path", dst: "str | Path", topic: str | None,
 
 
 def _copy(src: Path, reader: AnyReader, out, topic: str, out_topic: str,
-          upsample_fn: Callable[["BagCloud"], np.ndarray], on_progress: Callable[[int], None] | None) -> BagReport:
+          upsample_fn: Callable[["BagCloud"], "np.ndarray | DenseCloud"], on_progress: Callable[[int], None] | None,
+          organised: bool) -> BagReport:
     """Copy every message of ``reader`` to ``out``, each up-sampled cloud right after the message it came from."""
     report = BagReport(src, out_topic)
     try:
@@ -676,13 +723,13 @@ def _copy(src: Path, reader: AnyReader, out, topic: str, out_topic: str,
         def flush(before: int | None) -> BagCloud | None:
             cloud = pending
             while cloud is not None and (before is None or cloud.timestamp_ns < before):
-                dense = np.asarray(upsample_fn(cloud), dtype=np.float32)
-                msg = points_to_pointcloud2(out.store, dense, cloud.stamp_ns, cloud.frame_id, cloud.seq,
-                                            confidence=True)
+                dense = upsample_fn(cloud)
+                msg = dense_message(out.store, dense, cloud, organised=organised)
                 out.write(cloud_conn, cloud.timestamp_ns, out.serialize(msg))
+                count = len(dense.points if isinstance(dense, DenseCloud) else dense)
                 report.clouds, report.points_in, report.points_out = (report.clouds + 1,
                                                                        report.points_in + len(cloud.points),
-                                                                       report.points_out + len(dense))
+                                                                       report.points_out + count)
                 cloud = next(clouds, None)
             return cloud
 
