@@ -546,6 +546,9 @@ def sensor_workspace(real_data, tmp_path, monkeypatch) -> Path:
         if f.name != "metadata.yaml":
             shutil.copyfile(f, ws / "vlp16_no_metadata" / f.name)
     shutil.copy(real_data / "rosbag" / "embag_luminar_test.bag", ws / "luminar.bag")
+    shutil.copy(pcap / "OS-1-128_v2.3.0_1024x10.json", ws / "os128.json")  # another sensor's metadata
+    (ws / "incomplete.json").write_text('{"a": 1}')  # the SDK's error: a heading line ending in ':', then details
+    (ws / "garbled_start.pcap").write_bytes(data[:24] + bytes(5000) + data[24:])  # no packet before the corruption
     (ws / "earlier.mcap").write_bytes(b"an earlier recording")
     (ws / "link.mcap").symlink_to("vlp16.pcap")
     monkeypatch.chdir(ws)
@@ -565,6 +568,15 @@ SENSOR_CASES = [
      "--sensor vlp16"),
     ("upsample-capture-no-metadata", ["upsample", "os64_no_metadata/capture.pcap", "-o", "o", "--model",
                                       "bilinear_skip"], 2, "metadata"),
+    ("upsample-capture-other-sensors-metadata", ["upsample", "os64.pcap", "--metadata", "os128.json", "-o", "o",
+                                                 "--model", "bilinear_skip"], 2,
+     "os64.pcap: metadata os128.json does not fit the capture: it describes lidar packets of 8448 bytes"),
+    ("upsample-capture-incomplete-metadata", ["upsample", "os64.pcap", "--metadata", "incomplete.json", "-o", "o",
+                                              "--model", "bilinear_skip"], 2,
+     "Critical Metadata Issues Exist: $.lidar_data_format.columns_per_frame: Missing field"),
+    ("upsample-capture-corrupt-before-any-packet", ["upsample", "garbled_start.pcap", "-o", "o", "--model",
+                                                    "bilinear_skip"], 2,
+     "garbled_start.pcap: corrupt record at byte offset 24 (not a pcap record header)"),
     ("upsample-captures-with-scans", ["upsample", "vlp16.pcap", "os64.json", "-o", "o", "--model",
                                       "bilinear_skip"], 2, "separate runs"),
     ("upsample-bag-no-such-topic", ["upsample", "vlp16_bag", "--topic", "/nope", "-o", "o", "--model",
@@ -607,6 +619,8 @@ SENSOR_CASES = [
                                      "os64.json", "--overwrite"], 2, "is the input --metadata os64.json"),
     ("stream-mcap-is-the-metadata-found", ["stream", "--pcap", "os64.pcap", "--mcap", "os64.json", "--overwrite"],
      2, "is the input --metadata os64.json"),
+    ("stream-pcap-other-sensors-metadata", ["stream", "--pcap", "os64.pcap", "--metadata", "os128.json", "--mcap",
+                                            "s.mcap"], 2, "metadata os128.json does not fit the capture"),
     ("stream-ouster-without-metadata", ["stream", "--pcap", "os64_no_metadata/capture.pcap", "--mcap", "s.mcap"],
      2, "metadata"),
 ]
@@ -622,3 +636,85 @@ def test_bad_sensor_command_line(sensor_workspace, capsys, argv, code, needle):
     assert len(lines) == 1, err
     assert lines[0].startswith("error: ") and needle in lines[0], lines[0]
     assert snapshot(sensor_workspace) == before
+
+
+def _record_offsets(data: bytes) -> list[int]:
+    """Byte offsets of the record headers of a little-endian classic pcap."""
+    offsets, at = [], 24
+    while at < len(data):
+        offsets.append(at)
+        at += 16 + int.from_bytes(data[at + 8:at + 12], "little")
+    return offsets
+
+
+def test_upsample_capture_with_corrupt_bytes_stops_there_with_exit_1(real_data, sensor_workspace, capsys):
+    """5 KB of garbage between two records of a capture: named for what it is (a corrupt record at its byte
+    offset, not a capture cut off), the rotations before it are written, then exit 1 (decision: no resync, see
+    flashsr.sources.check_pcap); the message says how many were written."""
+    from flashsr.sources import open_capture
+
+    data = (real_data / "pcap" / "hdl32_example.pcap").read_bytes()
+    at = _record_offsets(data)[600]
+    garbage = np.random.default_rng(3).integers(0, 256, 5000, dtype=np.uint8).tobytes()
+    (sensor_workspace / "garbled.pcap").write_bytes(data[:at] + garbage + data[at:])
+    (sensor_workspace / "cut.pcap").write_bytes(data[:at])  # the capture up to the corruption
+    before_it = len(list(open_capture(sensor_workspace / "cut.pcap")))
+    assert 0 < before_it < 5
+    rc, out, err = run_cli(["upsample", "garbled.pcap", "-o", "o", "--model", "bilinear_skip"], capsys)
+    assert rc == 1 and err.splitlines() == [
+        f"error: garbled.pcap: corrupt record at byte offset {at} (not a pcap record header; the {len(data) + 5000 - at}"
+        f" bytes from there were not read); {before_it} rotation(s) were written before it"], err
+    assert sorted(p.name for p in (sensor_workspace / "o").iterdir()) == [
+        f"garbled_r{i:06d}.bin" for i in range(before_it)]  # no temporary file either
+    # two captures: the count says which were written where
+    rc, out, err = run_cli(["upsample", "vlp16.pcap", "garbled.pcap", "-o", "o2", "--model", "bilinear_skip"], capsys)
+    assert rc == 1 and err.endswith(f"{before_it + 1} rotation(s) were written before it, {before_it} of them from "
+                                    "this capture\n"), err
+    # the stream replays up to it and fails there (exit 1), naming it the same way
+    rc, out, err = run_cli(["stream", "--pcap", "garbled.pcap", "--rate", "max", "--mcap", "s.mcap"], capsys)
+    assert rc == 1 and f"corrupt record at byte offset {at}" in err, err
+
+
+def test_upsample_stops_at_the_first_write_that_fails(workspace, capsys, monkeypatch):
+    """Disk full (ENOSPC, here from fsync, where delayed allocation reports it): the run stops at the first failed
+    write, exit 1 and one line naming the file, the model is not run on the remaining scans, no temporary file
+    is left; the same for the rotations of a capture."""
+    import errno
+
+    import flashsr.io
+    from flashsr.infer import Upsampler
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    runs = []
+    predict = Upsampler.predict
+    monkeypatch.setattr(Upsampler, "predict", lambda self, *a, **k: runs.append(1) or predict(self, *a, **k))
+    monkeypatch.setattr(flashsr.io.os, "fsync", full)
+    before = snapshot(workspace)
+    rc, out, err = run_cli(["upsample", "data", "-o", "u", "--model", "bilinear_skip", "--batch", "1",
+                            "--drop-beams", "4"], capsys)
+    assert rc == 1 and err.splitlines() == [
+        "error: u/drive0/000000.bin: cannot write (No space left on device); stopped there, 0 of 6 scan(s) written"
+    ], err
+    assert len(runs) == 1
+    assert {k: v for k, v in snapshot(workspace).items() if not k.startswith("u/")} == before
+    assert not [f for _, _, files in os.walk(workspace / "u") for f in files]  # no temporary file
+
+
+@pytest.mark.real
+def test_upsample_capture_stops_at_the_first_write_that_fails(real_data, tmp_path, capsys, monkeypatch):
+    import errno
+
+    import flashsr.io
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(flashsr.io.os, "fsync", full)
+    monkeypatch.chdir(tmp_path)
+    shutil.copy(real_data / "pcap" / "hdl32_example.pcap", "hdl32.pcap")
+    rc, out, err = run_cli(["upsample", "hdl32.pcap", "-o", "o", "--model", "bilinear_skip", "--batch", "1"], capsys)
+    assert rc == 1 and err.splitlines() == [
+        "error: o/hdl32_r000000.bin: cannot write (No space left on device); stopped there, nothing was written"], err
+    assert not list((tmp_path / "o").iterdir())

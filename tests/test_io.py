@@ -174,6 +174,22 @@ def test_bin_writer_pads_and_trims_to_four_columns(tmp_path):
 def test_output_name():
     assert output_name("a/n008__LIDAR_TOP__1.pcd.bin", ".ply") == "n008__LIDAR_TOP__1.ply"
     assert output_name("000001.bin", ".pcd") == "000001.pcd"
+    assert output_name("Fahrt 1/scän 1 (copy).bin", ".ply") == "scän 1 (copy).ply"  # the input's name, as it is
+    assert output_name("drive #2 – ü.pcap", "") == "drive #2 – ü"
+
+
+def test_stale_temps_are_the_atomic_writers_files_and_folders_only(tmp_path):
+    """Files of atomic_write and the staging folders of the bag writer (mkdtemp) beside the outputs; not a
+    symlink, not another output's, not a look-alike name."""
+    from flashsr.io import stale_temps
+
+    (tmp_path / ".a.bin.k3_x9q2z.tmp").write_bytes(b"")
+    (tmp_path / ".bag.a1b2c3d4.tmp").mkdir()
+    (tmp_path / ".b.bin.k3_x9q2z.tmp").write_bytes(b"")
+    (tmp_path / ".a.bin.K3_X9Q2Z.tmp").write_bytes(b"")
+    (tmp_path / ".bag.zzzzzzzz.tmp").symlink_to(tmp_path / ".bag.a1b2c3d4.tmp")
+    found = stale_temps([tmp_path / "a.bin", tmp_path / "bag"])
+    assert sorted(p.name for p in found) == [".a.bin.k3_x9q2z.tmp", ".bag.a1b2c3d4.tmp"]
 
 
 def test_written_files_get_normal_permissions(tmp_path):

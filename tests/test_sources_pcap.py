@@ -176,3 +176,34 @@ def test_hdl64e_without_calibration_in_the_stream_is_refused(real_data):
     assert velodyne.detect_model([p for _, p in packets]).name == "hdl64e"
     with pytest.raises(ValueError, match="HDL-64E packets, but no calibration found in the first 200"):
         list(velodyne.decode_packets(packets))
+
+
+def test_corrupt_bytes_inside_a_capture_are_named_at_their_offset(real_data, tmp_path):
+    """Garbage between two records (not a capture cut off): the capture opens, its rotations before the garbage
+    decode, then CaptureError names the byte offset; garbage before the first packet is refused on opening; a
+    capture cut inside its last record is still 'truncated'."""
+    data = (real_data / "pcap" / "hdl32_example.pcap").read_bytes()
+    at = 24
+    for _ in range(700):
+        at += 16 + int.from_bytes(data[at + 8:at + 12], "little")
+    for fill in (bytes(5000), np.random.default_rng(0).integers(0, 256, 5000, dtype=np.uint8).tobytes()):
+        bad = tmp_path / "bad.pcap"
+        bad.write_bytes(data[:at] + fill + data[at:])
+        capture = open_capture(bad)
+        got = []
+        with pytest.raises(CaptureError, match=rf"bad\.pcap: corrupt record at byte offset {at} \(not a pcap "
+                                               rf"record header; the {len(data) + 5000 - at} bytes from there"):
+            got.extend(capture)
+        assert len(got) == 3
+    (tmp_path / "start.pcap").write_bytes(data[:24] + bytes(100) + data[24:])
+    with pytest.raises(CaptureError, match=r"start\.pcap: corrupt record at byte offset 24 .*no packet before it"):
+        open_capture(tmp_path / "start.pcap")
+
+
+def test_ouster_metadata_of_another_sensor_is_refused_on_opening(real_data):
+    pcaps = real_data / "pcap"
+    with pytest.raises(CaptureError, match=r"ouster_example\.pcap: metadata OS-1-128_v2\.3\.0_1024x10\.json does "
+                                           r"not fit the capture: it describes lidar packets of 8448 bytes "
+                                           r"\(RNG15_RFL8_NIR8 profile, 128 x 1024\); the capture's UDP payloads "
+                                           r"are of 12608 bytes"):
+        open_capture(pcaps / "ouster_example.pcap", metadata=pcaps / "OS-1-128_v2.3.0_1024x10.json")

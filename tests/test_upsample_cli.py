@@ -120,3 +120,80 @@ def test_rerun_removes_the_temporary_files_a_killed_write_left(scans, tmp_path, 
     assert rc == 0, capsys.readouterr()
     assert not stale.exists() and (folder / "kitti_raw_seqA_0000000000.bin").is_file()
     assert all(path.read_bytes() == b"not flashsr's to remove" for path in keep)
+
+
+def _stale_and_look_alikes(folder, output: str) -> tuple:
+    """A killed write's temporary file for ``output`` in ``folder``, and files that only look like one."""
+    folder.mkdir(parents=True, exist_ok=True)
+    stale = folder / f".{output}.k3_x9q2z.tmp"
+    stale.write_bytes(b"half a file")
+    keep = [folder / f".{output}.notes.tmp", folder / f".something_else.bin.k3_x9q2z.tmp"]
+    for path in keep:
+        path.write_bytes(b"not flashsr's to remove")
+    return stale, keep
+
+
+def test_rerun_removes_the_temporary_files_a_killed_capture_or_bag_write_left(real_data, tmp_path, capsys):
+    """As for scans: the rerun removes the temporary file of each rotation it writes, and the temporary folder of
+    the bag (the bag writer stages a whole bag in a hidden folder), nothing else."""
+    out = tmp_path / "out"
+    stale, keep = _stale_and_look_alikes(out, "velodyne_example_r000000.bin")
+    assert main(["upsample", str(real_data / "pcap" / "velodyne_example.pcap"), "-o", str(out), "--model",
+                 "bilinear_skip"]) == 0
+    assert not stale.exists() and all(path.read_bytes() == b"not flashsr's to remove" for path in keep)
+    assert f"removed {stale}" in capsys.readouterr().out
+    bag_stage = tmp_path / ".dense.a1b2c3d4.tmp"
+    (bag_stage / "dense").mkdir(parents=True)
+    (bag_stage / "dense" / "dense_0.db3").write_bytes(b"half a bag")
+    other = tmp_path / ".other.a1b2c3d4.tmp"
+    other.mkdir()
+    assert main(["upsample", str(real_data / "rosbag" / "nebula_vlp16"), "-o", str(tmp_path / "dense"), "--model",
+                 "bilinear_skip"]) == 0
+    assert not bag_stage.exists() and other.is_dir() and (tmp_path / "dense" / "metadata.yaml").is_file()
+
+
+def test_output_names_mirror_the_input_names(real_data, tmp_path, capsys):
+    """Spaces, non-ASCII letters: the outputs keep the inputs' names (scans, folders and captures)."""
+    src = tmp_path / "in"
+    (src / "Fahrt ü").mkdir(parents=True)
+    shutil.copy(real_data / "kitti-hdl64" / "kitti_raw_seqA_0000000000.bin", src / "Fahrt ü" / "scän 1.bin")
+    shutil.copy(real_data / "pcap" / "velodyne_example.pcap", tmp_path / "Straße 2.pcap")
+    out = tmp_path / "out"
+    assert main(["upsample", str(src), "-o", str(out), "--model", "nearest", "--drop-beams", "4"]) == 0
+    assert main(["upsample", str(src / "Fahrt ü" / "scän 1.bin"), "-o", str(out), "--model", "nearest",
+                 "--drop-beams", "4", "--format", "ply"]) == 0
+    assert main(["upsample", str(tmp_path / "Straße 2.pcap"), "-o", str(out), "--model", "bilinear_skip"]) == 0
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()) == [
+        "Fahrt ü/scän 1.bin", "Straße 2_r000000.bin", "scän 1.ply"]
+
+
+def test_captures_and_bags_in_a_folder_are_taken_as_if_given(real_data, tmp_path, capsys):
+    """A folder of captures (their metadata JSON beside them) is up-sampled as the captures given one by one, the
+    outputs under OUT mirroring the folder; a folder of bags likewise (each bag to OUT/<its path>); a folder that
+    mixes scans, captures and bags is refused (exit 2, one line naming what it holds), as such inputs given
+    directly are."""
+    caps = tmp_path / "caps"
+    (caps / "day 2").mkdir(parents=True)
+    shutil.copy(real_data / "pcap" / "velodyne_example.pcap", caps / "vlp.pcap")
+    shutil.copy(real_data / "pcap" / "OS-1-32-G_v2.1.1_1024x10.pcap", caps / "day 2" / "os32.pcap")
+    shutil.copy(real_data / "pcap" / "OS-1-32-G_v2.1.1_1024x10.json", caps / "day 2" / "os32.json")
+    (caps / "README").write_text("two drives\n")
+    out = tmp_path / "out"
+    assert main(["upsample", str(caps), "-o", str(out), "--model", "bilinear_skip"]) == 0, capsys.readouterr()
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()) == [
+        "day 2/os32_r000000.bin", "vlp_r000000.bin"]
+    assert main(["upsample", str(caps), "-o", str(out), "--model", "bilinear_skip"]) == 0  # a rerun resumes
+    assert "skipped 1 existing" in capsys.readouterr().out
+
+    bags = tmp_path / "bags"
+    bags.mkdir()
+    shutil.copytree(real_data / "rosbag" / "nebula_vlp16", bags / "run 1")
+    assert main(["upsample", str(bags), "-o", str(tmp_path / "dense"), "--model", "bilinear_skip"]) == 0
+    assert (tmp_path / "dense" / "run 1" / "metadata.yaml").is_file()
+    capsys.readouterr()
+
+    shutil.copy(real_data / "kitti-hdl64" / "kitti_raw_seqA_0000000000.bin", caps / "scan.bin")
+    assert main(["upsample", str(caps), "-o", str(tmp_path / "mixed"), "--model", "bilinear_skip"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and f"{caps} holds scan files and sensor captures" in err, err
+    assert not (tmp_path / "mixed").exists()
