@@ -29,9 +29,11 @@ import numpy as np
 
 from flashsr.data.layouts import find_scans
 from flashsr.infer import Upsampler, check_scan, low_res_input, merge_points
-from flashsr.io import ScanFileError, output_name, read_scan, stale_temps, write_scan
+from flashsr.errors import WorkError
+from flashsr.io import ScanFileError, is_scan_file, output_name, read_scan, remove_stale_temps, write_scan
 from flashsr.parallel import lookahead, prefetch, worker_pool
 from flashsr.sensors import Sensor
+from flashsr.sources import is_bag, is_capture
 
 Pair = tuple[Path, Path]
 
@@ -75,21 +77,48 @@ def plan_outputs(inputs: Sequence["str | Path"], outdir: "str | Path", suffix: s
     return pairs
 
 
+class WriteError(WorkError):
+    """An output that could not be written (disk full, a read-only or vanished folder): the run stopped there,
+    since every later write would fail the same way after the model ran for it. ``report``: what was done."""
+
+    def __init__(self, path: Path, error: OSError, report: "BatchReport") -> None:
+        super().__init__(f"{path}: cannot write ({error.strerror or error})")
+        self.path, self.error, self.report = path, error, report
+
+
+def find_inputs(folder: "str | Path", outdir: "str | Path") -> dict[str, list[Path]]:
+    """The inputs under ``folder``, sorted, by kind: ``"scans"`` (scan files), ``"capture"`` (``.pcap``),
+    ``"bag"`` (``.bag`` files and ROS 2 bag folders, not entered: their files are the bag's). Hidden entries and an
+    ``outdir`` inside ``folder`` (outputs of an earlier run) are skipped; other files (a capture's metadata JSON, a
+    README) are not inputs."""
+    found: dict[str, list[Path]] = {"scans": [], "capture": [], "bag": []}
+    out_root = Path(outdir).resolve()
+    for here, dirs, files in os.walk(folder):
+        here = Path(here)
+        dirs[:] = [d for d in sorted(dirs) if not d.startswith(".") and (here / d).resolve() != out_root]
+        found["bag"] += [here / d for d in dirs if is_bag(here / d)]
+        dirs[:] = [d for d in dirs if not is_bag(here / d)]
+        for path in (here / f for f in sorted(files) if not f.startswith(".")):
+            kind = "bag" if path.suffix == ".bag" else "capture" if is_capture(path) else "scans"
+            if kind != "scans" or is_scan_file(path):
+                found[kind].append(path)
+    return {kind: sorted(paths) for kind, paths in found.items()}
+
+
 @dataclass
 class BatchReport:
     """Outcome of :func:`upsample_files`: outputs written, finished outputs of an earlier run kept,
-    ``(input, reason)`` for files that failed, and how many of those were refused on reading (unreadable, or not
-    a scan of the run: nothing was computed for them; the others failed to write)."""
+    ``(input, reason)`` for files refused on reading (unreadable, or not a scan of the run: nothing was computed
+    for them)."""
 
     written: list[Path] = field(default_factory=list)
     skipped: list[Path] = field(default_factory=list)
     failed: list[tuple[Path, str]] = field(default_factory=list)
-    unreadable: int = 0
 
     @property
     def refused(self) -> bool:
         """Whether every failure was a scan refused on reading and nothing was written: a run that did no work."""
-        return bool(self.failed) and not self.written and self.unreadable == len(self.failed)
+        return bool(self.failed) and not self.written
 
 
 def _read(src: Path, *, columns: int | None, sensor: Sensor, drop_beams: int | None, factor: int,
@@ -119,18 +148,17 @@ def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 
     ``sensor``, ``drop_beams``, ``mc_samples``, ``max_rel_std`` and ``with_std``.
 
     With ``workers > 0`` (:mod:`flashsr.parallel`) reading, projecting, merging and writing run in that many
-    worker threads while the model runs. Unreadable or unwritable files, and scans whose points do not fit
+    worker threads while the model runs. Unreadable files, and scans whose points do not fit
     the run (another sensor's scan, or a high-res scan without ``drop_beams``: :func:`flashsr.infer.check_scan`),
     are skipped, recorded in the report and announced with
-    ``on_message("skipped ...")``; reader warnings (e.g. NaN points dropped) go to ``on_message`` too.
+    ``on_message("skipped ...")``; reader warnings (e.g. NaN points dropped) go to ``on_message`` too. A write
+    that fails stops the run there: :class:`WriteError` (outputs written before it are kept, none is partial).
     ``on_progress(n)`` is called as inputs are done.
     """
     sensor = upsampler.checked_sensor(sensor, drop_beams=drop_beams, mc_samples=mc_samples, with_std=with_std)
     report = BatchReport(skipped=[dst for _, dst in pairs if not overwrite and dst.exists()])
     pairs = [(src, dst) for src, dst in pairs if overwrite or not dst.exists()]
-    for temp in stale_temps(dst for _, dst in pairs):  # left by a killed run beside the outputs written now
-        temp.unlink(missing_ok=True)
-        on_message(f"removed {temp}: the temporary file of a write that was killed")
+    remove_stale_temps((dst for _, dst in pairs), on_message)
     geometry = dict(sensor=sensor, factor=upsampler.factor, offset=upsampler.offset)
     progress = on_progress or (lambda n: None)
 
@@ -138,42 +166,41 @@ def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 
         report.failed.append((path, reason))
         on_message(f"skipped {reason}")
 
-    writes: deque[tuple[Path, Path, Future]] = deque()
+    writes: deque[tuple[Path, Future]] = deque()
 
     def collect(keep: int) -> None:
         while len(writes) > keep:
-            src, dst, future = writes.popleft()
+            dst, future = writes.popleft()
             try:
                 report.written.append(future.result())
             except OSError as e:
-                fail(src, f"cannot write {dst}: {e}")
+                raise WriteError(dst, e, report) from None
             progress(1)
 
-    def run(chunk: list[tuple[Path, Path, np.ndarray, np.ndarray]]) -> None:
+    def run(chunk: list[tuple[Path, np.ndarray, np.ndarray]]) -> None:
         pred = upsampler.predict(np.stack([image for *_, image in chunk]), mc_samples=mc_samples,
                                  max_rel_std=max_rel_std, sensor=sensor)
-        for i, (src, dst, points, _) in enumerate(chunk):
+        for i, (dst, points, _) in enumerate(chunk):
             std = pred.std[i] if with_std else None
-            writes.append((src, dst, pool.submit(_write, dst, points, pred.range[i], pred.confidence[i], std,
-                                                 overwrite=overwrite, **geometry)))
+            writes.append((dst, pool.submit(_write, dst, points, pred.range[i], pred.confidence[i], std,
+                                            overwrite=overwrite, **geometry)))
         chunk.clear()
         collect(ahead)
 
     with worker_pool(workers) as pool:
         ahead = lookahead(pool, workers)
         read = partial(_read, columns=columns, drop_beams=drop_beams, **geometry)
-        chunk: list[tuple[Path, Path, np.ndarray, np.ndarray]] = []
+        chunk: list[tuple[Path, np.ndarray, np.ndarray]] = []
         for (src, dst), (_, future) in zip(pairs, prefetch(pool, read, [src for src, _ in pairs], ahead)):
             try:
                 points, image, messages = future.result()
             except (ScanFileError, OSError) as e:
-                report.unreadable += 1
                 fail(src, str(e))
                 progress(1)
                 continue
             for message in messages:
                 on_message(f"warning: {message}")
-            chunk.append((src, dst, points, image))
+            chunk.append((dst, points, image))
             if len(chunk) == batch:
                 run(chunk)
         if chunk:

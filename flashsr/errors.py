@@ -128,3 +128,17 @@ def error_line(error: BaseException) -> str:
         return f"{where}{error.strerror}"
     return (f"{type(error).__name__}: {text or 'no message'} (unexpected; run with --debug for the traceback and "
             "report it)")
+
+
+def first_line(e: BaseException) -> str:
+    """The first line of an exception's message (``KeyError`` without its quotes), else its type name. A line
+    ending in ``:`` heads the details below it (``ERROR: Critical Metadata Issues Exist:`` then one issue a line),
+    so it is joined with the next one: the line says what, not just that."""
+    text = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    if not lines:
+        return type(e).__name__
+    shown = 1
+    while lines[shown - 1].endswith(":") and shown < len(lines):
+        shown += 1
+    return " ".join(lines[:shown])

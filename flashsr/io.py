@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import tempfile
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable, Iterator, Literal
+from typing import Callable, Iterable, Iterator, Literal
 
 import numpy as np
 
@@ -372,10 +373,13 @@ def _write_las(f, points: np.ndarray, names: list[str], compress: bool) -> None:
 _TEMP_NAME = re.compile(r"\.(?P<name>.+)\.[a-z0-9_]{8}\.tmp")
 
 
-def stale_temps(paths: Iterable["str | Path"]) -> list[Path]:
+def stale_temps(paths: Iterable["str | Path"], matching: "re.Pattern[str] | None" = None) -> list[Path]:
     """The temporary files :func:`atomic_write` left beside any of ``paths`` when it was killed before its rename
-    (SIGKILL, power loss; an exception removes its own): regular hidden files named ``.<name>.<8 random>.tmp``
-    after one of ``paths``, nothing else. Each folder is listed once."""
+    (SIGKILL, power loss; an exception removes its own), and the staging folders of the same name that
+    :func:`flashsr.sources.rosbag.write_upsampled_bag` leaves (``tempfile.mkdtemp``): hidden regular files or
+    folders (not links) named ``.<name>.<8 random>.tmp`` after one of ``paths`` (or, with ``matching``, after any
+    name in their folders that it fullmatches: the outputs of a capture, named as its rotations are decoded),
+    nothing else. Each folder is listed once."""
     wanted: dict[Path, set[str]] = {}
     for path in map(Path, paths):
         wanted.setdefault(path.parent, set()).add(path.name)
@@ -387,9 +391,22 @@ def stale_temps(paths: Iterable["str | Path"]) -> list[Path]:
             continue
         for entry in entries:
             match = _TEMP_NAME.fullmatch(entry.name)
-            if match and match["name"] in names and entry.is_file(follow_symlinks=False):
+            if (match and (match["name"] in names or (matching and matching.fullmatch(match["name"])))
+                    and (entry.is_file(follow_symlinks=False) or entry.is_dir(follow_symlinks=False))):
                 found.append(folder / entry.name)
     return found
+
+
+def remove_stale_temps(paths: Iterable["str | Path"], on_message: Callable[[str], None],
+                       matching: "re.Pattern[str] | None" = None) -> None:
+    """Remove the :func:`stale_temps` of ``paths`` (folders with their contents), each announced with
+    ``on_message``: a rerun clears what a killed run left beside the outputs it writes now."""
+    for temp in stale_temps(paths, matching):
+        if temp.is_dir():
+            shutil.rmtree(temp, ignore_errors=True)
+        else:
+            temp.unlink(missing_ok=True)
+        on_message(f"removed {temp}: the temporary file of a write that was killed")
 
 
 @contextmanager
@@ -473,12 +490,10 @@ def same_path(a: "str | Path", b: "str | Path") -> bool:
     return same_file(a, b) or Path(a).resolve() == Path(b).resolve()
 
 
-_SAFE_STEM = re.compile(r"[^A-Za-z0-9._+-]")
-
-
 def output_name(input_path: "str | Path", suffix: str) -> str:
-    """File name for the output of ``input_path`` with format ``suffix`` (``.bin``, ``.pcd``, ...)."""
+    """File name for the output of ``input_path`` with format ``suffix`` (``.bin``, ``.pcd``, ...): the input's
+    name as it is (spaces, any letter the file system takes) with its scan suffix replaced."""
     name = Path(input_path).name
     kind = scan_suffix(name)
     stem = name[: -len(kind)] if kind and name.lower().endswith(kind) else Path(name).stem
-    return _SAFE_STEM.sub("_", stem) + suffix
+    return stem + suffix

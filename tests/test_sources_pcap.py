@@ -186,6 +186,8 @@ def test_corrupt_bytes_inside_a_capture_are_named_at_their_offset(real_data, tmp
     at = 24
     for _ in range(700):
         at += 16 + int.from_bytes(data[at + 8:at + 12], "little")
+    (tmp_path / "cut.pcap").write_bytes(data[:at])
+    before_it = len(list(open_capture(tmp_path / "cut.pcap")))  # the whole capture up to the garbage
     for fill in (bytes(5000), np.random.default_rng(0).integers(0, 256, 5000, dtype=np.uint8).tobytes()):
         bad = tmp_path / "bad.pcap"
         bad.write_bytes(data[:at] + fill + data[at:])
@@ -194,7 +196,7 @@ def test_corrupt_bytes_inside_a_capture_are_named_at_their_offset(real_data, tmp
         with pytest.raises(CaptureError, match=rf"bad\.pcap: corrupt record at byte offset {at} \(not a pcap "
                                                rf"record header; the {len(data) + 5000 - at} bytes from there"):
             got.extend(capture)
-        assert len(got) == 3
+        assert len(got) == before_it == 4
     (tmp_path / "start.pcap").write_bytes(data[:24] + bytes(100) + data[24:])
     with pytest.raises(CaptureError, match=r"start\.pcap: corrupt record at byte offset 24 .*no packet before it"):
         open_capture(tmp_path / "start.pcap")

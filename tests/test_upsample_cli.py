@@ -183,7 +183,7 @@ def test_captures_and_bags_in_a_folder_are_taken_as_if_given(real_data, tmp_path
     assert sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()) == [
         "day 2/os32_r000000.bin", "vlp_r000000.bin"]
     assert main(["upsample", str(caps), "-o", str(out), "--model", "bilinear_skip"]) == 0  # a rerun resumes
-    assert "skipped 1 existing" in capsys.readouterr().out
+    assert "written 0 rotation(s), skipped 2 existing" in capsys.readouterr().out
 
     bags = tmp_path / "bags"
     bags.mkdir()

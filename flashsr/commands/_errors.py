@@ -9,7 +9,7 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from flashsr.errors import UsageError, WorkError  # noqa: F401 - the verbs import both from here
+from flashsr.errors import UsageError, WorkError, first_line  # noqa: F401 - the verbs import them from here
 from flashsr.io import SCAN_SUFFIXES, is_scan_file, same_path
 from flashsr.sensors import SENSORS, Sensor, get_sensor
 
@@ -18,13 +18,6 @@ if TYPE_CHECKING:
     from flashsr.sources import Capture
 
 SCAN_FORMATS = ", ".join(SCAN_SUFFIXES[:1] + (".pcd.bin",) + SCAN_SUFFIXES[1:])
-
-
-def first_line(e: BaseException) -> str:
-    """The first line of an exception's message (``KeyError`` without its quotes), else its type name."""
-    text = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)
-    text = text.strip()
-    return text.splitlines()[0] if text else type(e).__name__
 
 
 def one_line(message: object) -> str:

@@ -1,34 +1,46 @@
 """``flashsr upsample INPUT... -o OUTDIR --model CKPT|NAME``: up-sample scan files or folders, sensor captures
-(Velodyne/Ouster ``.pcap``: one output per complete rotation, partial ones dropped and counted) or a ROS bag (a
+(Velodyne/Ouster ``.pcap``: one output per complete rotation, partial ones dropped and counted) or ROS bags (a
 new bag with every message copied and the up-sampled clouds added on their own topic).
 
-Exit codes: 0 all written, 1 some inputs failed (listed on stdout, the rest processed) or a write failed, 2
-refused before writing anything (an output would replace an input, bad options, a model or ``--drop-beams`` that
-does not fit, or every scan to do refused on reading: unreadable or not a scan of the run), 130 interrupted. Outputs are written atomically, so a rerun resumes: finished outputs are kept and skipped
-(``--overwrite`` redoes them, never over an input).
+A folder is walked for its inputs (hidden entries skipped): scan files (``.bin``, ``.pcd.bin``, ``.npy``, ``.pcd``,
+``.ply``; KITTI layouts included), captures (``.pcap``, with their Ouster metadata ``.json`` beside them) and bags
+(``.bag`` files, ROS 2 bag folders). Each is taken as if given directly, its output under OUTDIR at its path
+relative to the folder (scans and rotations keep their names, a bag its name); a folder holding inputs of two
+kinds is refused, as they are given directly (one kind per run). Other files (metadata JSON, READMEs, ...) are not
+inputs.
+
+Exit codes: 0 all written, 1 some inputs failed (listed on stdout, the rest processed), a capture turned out
+corrupt while it was read (the rotations before it are written), or a write failed (the run stops at the first:
+disk full, a read-only folder), 2 refused before writing anything (an output would replace an input, bad options,
+a model or ``--drop-beams`` that does not fit, a capture with another sensor's metadata, or every scan to do
+refused on reading: unreadable or not a scan of the run), 130 interrupted. Outputs are written atomically, so a
+rerun resumes: finished outputs are kept and skipped (``--overwrite`` redoes them, never over an input), and the
+temporary files a killed run left beside them are removed.
 """
 import argparse
+import re
 from pathlib import Path
 
 import numpy as np
 
 from tqdm import tqdm
 
-from flashsr.batch import BatchReport, plan_outputs, upsample_files
+from flashsr.batch import BatchReport, WriteError, find_inputs, plan_outputs, upsample_files
 from flashsr.commands._errors import (UsageError, WorkError, add_output_policy, apply_output_policy, check_at_least,
                                       check_columns, check_device, check_out_dir, first_line, load_capture,
                                       load_sensor, load_upsampler, one_line)
 from flashsr.infer import SensorMismatch, Upsampler, target_sensor
-from flashsr.io import output_name, write_scan
+from flashsr.io import output_name, remove_stale_temps, write_scan
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.sensors import Sensor
-from flashsr.sources import CaptureError, is_bag, is_capture, rotation_name
+from flashsr.sources import Capture, CaptureError, is_bag, is_capture, rotation_name
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("inputs", nargs="+", metavar="INPUT",
-                   help="scan files or folders (KITTI layouts are walked), sensor captures (Velodyne/Ouster .pcap), "
-                        "or one ROS bag")
+                   help="scan files (.bin, .pcd.bin, .npy, .pcd, .ply), sensor captures (Velodyne/Ouster .pcap), "
+                        "one ROS bag, or folders of one of these kinds (walked: KITTI layouts, ROS 2 bag folders; "
+                        "hidden entries and files of no such kind, e.g. metadata .json or README, are not inputs)")
     p.add_argument("-o", "--out", required=True, metavar="OUTDIR", help="output folder (input structure mirrored)")
     p.add_argument("--model", required=True, help="checkpoint (.safetensors, official .pth) or registry model name")
     p.add_argument("--sensor", default=None,
@@ -65,11 +77,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                                      "<topic>_upsampled, <namespace>/flashsr/points for packets)")
 
 
+_KINDS = {"scans": "scan files", "capture": "sensor captures", "bag": "ROS bags"}
+
+
 def run(args: argparse.Namespace) -> int:
-    kinds = {_kind(p) for p in args.inputs}
+    out = Path(args.out)
+    kinds: set[str] = set()
+    pairs: list[tuple[Path, Path]] = []  # captures: (capture, its output folder); bags: (bag, output bag)
+    for spec in map(Path, args.inputs):
+        if spec.is_dir() and not is_bag(spec):
+            held = {kind: paths for kind, paths in find_inputs(spec, out).items() if paths}
+            if len(held) > 1:
+                raise UsageError(f"{spec} holds {' and '.join(_KINDS[k] for k in held)} ("
+                                 f"{', '.join(str(paths[0]) for paths in held.values())}, ...); up-sample them in "
+                                 "separate runs, e.g. giving the captures or bags as inputs")
+            kind = next(iter(held), "scans")
+            pairs += [(p, out / p.relative_to(spec).parent if kind == "capture" else out / p.relative_to(spec))
+                      for p in held.get(kind, []) if kind != "scans"]
+        else:
+            kind = _kind(str(spec))
+            pairs.append((spec, out))
+        kinds.add(kind)
     if len(kinds) > 1:
         raise UsageError("give scan files/folders, sensor captures (.pcap) and ROS bags in separate runs")
-    return {"bag": _run_bag, "capture": _run_captures, "scans": _run_scans}[kinds.pop()](args)
+    kind = kinds.pop()
+    return _run_scans(args) if kind == "scans" else (_run_captures if kind == "capture" else _run_bags)(args, pairs)
 
 
 def _kind(path: str) -> str:
@@ -114,11 +146,15 @@ def _run_scans(args: argparse.Namespace) -> int:
         raise UsageError(first_line(e)) from None
     upsampler = _load(args, sensor)
     with tqdm(total=len(pairs), unit="scan", desc="upsample", disable=None) as bar:
-        report = upsample_files(
-            upsampler, pairs, batch=args.batch, columns=args.columns, overwrite=args.overwrite,
-            on_message=tqdm.write, on_progress=bar.update, drop_beams=args.drop_beams,
-            mc_samples=args.mc_samples, max_rel_std=args.max_rel_std, with_std=args.write_std,
-            workers=args.workers)
+        try:
+            report = upsample_files(
+                upsampler, pairs, batch=args.batch, columns=args.columns, overwrite=args.overwrite,
+                on_message=tqdm.write, on_progress=bar.update, drop_beams=args.drop_beams,
+                mc_samples=args.mc_samples, max_rel_std=args.max_rel_std, with_std=args.write_std,
+                workers=args.workers)
+        except WriteError as e:
+            todo = len(pairs) - len(e.report.skipped)
+            raise WorkError(f"{e}; stopped there, {len(e.report.written)} of {todo} scan(s) written") from None
     print(f"written {len(report.written)}, skipped {len(report.skipped)} existing, failed {len(report.failed)} "
           f"(in {Path(args.out)})")
     if report.failed:
@@ -149,51 +185,23 @@ def _target(upsampler: Upsampler, source: Sensor, args: argparse.Namespace) -> S
         raise UsageError(f"--model {args.model}: {first_line(e)}") from None
 
 
-def _run_captures(args: argparse.Namespace) -> int:
+def _run_captures(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> int:
     """``flashsr upsample CAPTURE.pcap... -o OUT``: every complete rotation of each capture to
-    ``OUT/<capture stem>_r<index>.<format>``; finished outputs are kept and skipped (resume)."""
+    ``<its output folder>/<capture stem>_r<index>.<format>``; finished outputs are kept and skipped (resume)."""
     _check_options(args)
     out = Path(args.out)
     check_out_dir(out)
-    captures = [load_capture(p, sensor=args.sensor, metadata=args.metadata) for p in args.inputs]
-    stems = [output_name(c.path, "") for c in captures]
+    captures = [(load_capture(p, sensor=args.sensor, metadata=args.metadata), folder) for p, folder in pairs]
+    stems = [folder / output_name(c.path, "") for c, folder in captures]
     if len(set(stems)) < len(stems):
-        raise UsageError(f"two captures have the same name ({', '.join(stems)}); their outputs would collide")
+        raise UsageError(f"two captures have the same name ({', '.join(map(str, stems))}); their outputs would "
+                         "collide")
     upsampler = _load(args, None)
-    targets = [_target(upsampler, c.sensor, args) for c in captures]
+    targets = [_target(upsampler, c.sensor, args) for c, _ in captures]
     written = skipped = partial = 0
-    for capture, stem, target in zip(captures, stems, targets):
-        bar = tqdm(desc=stem, unit="rotation", disable=None)
-        pending: list = []
-
-        def flush() -> None:
-            dense = upsampler.upsample_batch([r.points for r, _ in pending], sensor=target,
-                                             drop_beams=args.drop_beams, mc_samples=args.mc_samples,
-                                             max_rel_std=args.max_rel_std, with_std=args.write_std, batch=args.batch)
-            nonlocal written
-            for (_, path), points in zip(pending, dense):
-                write_scan(path, points, overwrite=True, confidence=True)
-                written += 1
-            bar.update(len(pending))
-            pending.clear()
-
-        try:
-            for rot in capture:
-                path = out / f"{rotation_name(capture.path, rot)}.{args.format}"
-                if path.exists() and not args.overwrite:
-                    skipped += 1
-                    continue
-                pending.append((rot, path))
-                if len(pending) == args.batch:
-                    flush()
-            if pending:
-                flush()
-        except CaptureError as e:
-            done = f"the {written} rotation(s) before it were written" if written else "nothing was written"
-            raise WorkError(f"{first_line(e)}; {done}") from None
-        finally:
-            bar.close()
-        partial += capture.partial_dropped or 0
+    for (capture, folder), target in zip(captures, targets):
+        done, skips = _upsample_capture(upsampler, capture, folder, target, args, written)
+        written, skipped, partial = written + done, skipped + skips, partial + (capture.partial_dropped or 0)
         print(f"{capture.path}: {capture.sensor.name}, {capture.rotations_total} complete rotation(s), "
               f"{capture.partial_dropped} partial one(s) dropped, up-sampled onto {target.name} "
               f"({target.beams} x {target.width})")
@@ -201,19 +209,83 @@ def _run_captures(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_bag(args: argparse.Namespace) -> int:
+def _upsample_capture(upsampler: Upsampler, capture: "Capture", folder: Path, target: Sensor,
+                      args: argparse.Namespace, before: int) -> tuple[int, int]:
+    """Up-sample the rotations of ``capture`` into ``folder`` (``before``: rotations the run wrote already);
+    returns ``(written, skipped existing)``. A corrupt capture or a failed write ends the run (:class:`WorkError`,
+    saying what was written)."""
+    stem, suffix = output_name(capture.path, ""), f".{args.format}"
+    remove_stale_temps([folder / f"{stem}{suffix}"], tqdm.write, re.compile(re.escape(stem) + r"_r\d{6}"
+                                                                            + re.escape(suffix)))
+    bar = tqdm(desc=stem, unit="rotation", disable=None)
+    pending: list = []
+    written = skipped = 0
+
+    def flush() -> None:
+        nonlocal written
+        dense = upsampler.upsample_batch([r.points for r, _ in pending], sensor=target, drop_beams=args.drop_beams,
+                                         mc_samples=args.mc_samples, max_rel_std=args.max_rel_std,
+                                         with_std=args.write_std, batch=args.batch)
+        for (_, path), points in zip(pending, dense):
+            try:
+                write_scan(path, points, overwrite=True, confidence=True)
+            except OSError as e:
+                raise WorkError(f"{path}: cannot write ({e.strerror or e}); stopped there, "
+                                f"{_written_before(before, written)}") from None
+            written += 1
+        bar.update(len(pending))
+        pending.clear()
+
+    try:
+        for rot in capture:
+            path = folder / f"{rotation_name(capture.path, rot)}{suffix}"
+            if path.exists() and not args.overwrite:
+                skipped += 1
+                continue
+            pending.append((rot, path))
+            if len(pending) == args.batch:
+                flush()
+        if pending:
+            flush()
+    except CaptureError as e:
+        if pending:  # the complete rotations before the corruption
+            flush()
+        raise WorkError(f"{first_line(e)}; {_written_before(before, written)}") from None
+    finally:
+        bar.close()
+    return written, skipped
+
+
+def _written_before(before: int, this: int) -> str:
+    """What a run that stops in a capture wrote: ``before`` rotations of earlier captures, ``this`` of it."""
+    if not before + this:
+        return "nothing was written"
+    return f"{before + this} rotation(s) were written before it" + (f", {this} of them from this capture"
+                                                                     if before else "")
+
+
+def _run_bags(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> int:
     """``flashsr upsample drive.bag [--topic T] -o dense.bag``: a bag in, the same bag plus up-sampled clouds out
-    (:func:`flashsr.sources.rosbag.write_upsampled_bag`). Clouds of driver packets go onto their sensor made
-    denser (:func:`flashsr.infer.target_sensor`), PointCloud2 clouds onto ``--sensor`` or the model's. Exit 2 for anything
-    refused; nothing is left on error."""
-    if len(args.inputs) != 1 or args.write_std:
-        raise UsageError("a ROS bag input is up-sampled alone (one INPUT, -o the output bag) and without --write-std")
+    (:func:`flashsr.sources.rosbag.write_upsampled_bag`); ``flashsr upsample BAGS/ -o OUT``: each bag of the folder
+    to ``OUT/<its path>``. Clouds of driver packets go onto their sensor made denser
+    (:func:`flashsr.infer.target_sensor`), PointCloud2 clouds onto ``--sensor`` or the model's. Exit 2 for
+    anything refused; nothing partial is left on error."""
+    direct = [src for src, dst in pairs if dst == Path(args.out)]
+    if (direct and len(args.inputs) != 1) or args.write_std:
+        raise UsageError("a ROS bag input is up-sampled alone (one INPUT, -o the output bag; or one folder of bags, "
+                         "-o their folder) and without --write-std")
+    for src, dst in pairs:
+        _run_bag(args, src, dst)
+    return 0
+
+
+def _run_bag(args: argparse.Namespace, src: Path, dst: Path) -> None:
+    """One bag ``src`` up-sampled into ``dst`` (see :func:`_run_bags`)."""
     _check_options(args)
     try:
         from flashsr.sources import rosbag
     except ImportError as e:
         raise UsageError(f"reading ROS bags needs rosbags: pip install 'flashsr[sensors]' ({e})") from None
-    src, dst = args.inputs[0], args.out
     sensor = load_sensor(args.sensor) if args.sensor else None
     try:
         if sensor is None and not rosbag.beam_layout_known(src, args.topic):
@@ -229,12 +301,14 @@ def _run_bag(args: argparse.Namespace) -> int:
         return upsampler.upsample(cloud.points, sensor=target, drop_beams=args.drop_beams,
                                   mc_samples=args.mc_samples, max_rel_std=args.max_rel_std)
 
+    remove_stale_temps([dst], tqdm.write)
     try:
         with tqdm(total=rosbag.message_count(src), unit="msg", desc="upsample", disable=None) as bar:
             report = rosbag.write_upsampled_bag(src, dst, args.topic, upsample, args.out_topic,
                                                 overwrite=args.overwrite, on_progress=bar.update)
     except (FileExistsError, ValueError) as e:
         raise UsageError(first_line(e)) from None
+    except OSError as e:
+        raise WorkError(f"{dst}: cannot write ({e.strerror or e}); nothing of it was left") from None
     print(f"written {report.path}: {report.messages} messages copied, {report.clouds} clouds up-sampled onto "
           f"{report.out_topic} ({report.points_in} -> {report.points_out} points)")
-    return 0

@@ -132,8 +132,21 @@ def _open_reader(path: Path, fh: BinaryIO) -> "dpkt.pcap.Reader | dpkt.pcapng.Re
         raise PcapError(f"{path}: not a pcap or pcapng capture") from None
 
 
+def _corruption(path: Path) -> tuple[int | None, str | None]:
+    """Byte offset and description of the corrupt record of a classic pcap (:func:`flashsr.sources.pcap_layout`);
+    ``(None, None)`` for a whole (or merely truncated) one."""
+    from flashsr.sources import CaptureError, pcap_layout
+
+    try:
+        layout = pcap_layout(path)
+    except CaptureError:  # a pcap without packets: the reader finds none
+        return None, None
+    return layout.corrupt_at, layout.corruption()
+
+
 def _datagrams(path: Path) -> Iterator[tuple[int, float, bytes]]:
-    """``(destination port, capture time s, payload)`` of every UDP/IPv4 datagram of a capture."""
+    """``(destination port, capture time s, payload)`` of every UDP/IPv4 datagram of a capture, up to its corrupt
+    bytes if any (then :class:`PcapError`)."""
     if not path.is_file():
         raise PcapError(f"{path}: no such capture file")
     with open(path, "rb") as fh:
@@ -141,8 +154,11 @@ def _datagrams(path: Path) -> Iterator[tuple[int, float, bytes]]:
         ip_layer = _LINK_LAYERS.get(reader.datalink())
         if ip_layer is None:
             raise PcapError(f"{path}: unsupported link type {reader.datalink()}")
+        corrupt_at, corruption = _corruption(path) if isinstance(reader, dpkt.pcap.Reader) else (None, None)
         try:
             for ts, buf in reader:
+                if corrupt_at is not None and fh.tell() > corrupt_at:  # dpkt read the record at corrupt_at
+                    raise PcapError(f"{path}: {corruption}")
                 try:
                     ip = ip_layer(buf)
                 except (ValueError, dpkt.dpkt.Error):
@@ -159,7 +175,8 @@ def read_pcap(path: "str | Path", port: int) -> Iterator[tuple[float, bytes]]:
 
     Raises :class:`PcapError` (at the first ``next``) when the file is missing, not pcap/pcapng, or of a link
     type other than Ethernet, Linux cooked, raw IP or BSD loopback; a truncated capture ends at its last whole
-    packet. Frames that do not parse as UDP over IPv4 are skipped, IPv4 fragments too: a capture of reassembled
+    packet; a pcap with corrupt bytes inside (:func:`flashsr.sources.check_pcap`) raises :class:`PcapError`
+    naming their offset after the packets before them. Frames that do not parse as UDP over IPv4 are skipped, IPv4 fragments too: a capture of reassembled
     datagrams replays, a fragmented one does not.
     """
     return ((ts, data) for dport, ts, data in _datagrams(Path(path)) if dport == port)
@@ -169,8 +186,14 @@ def lidar_port(path: "str | Path", probe: int = 1000) -> int:
     """The UDP destination port most of the first ``probe`` datagrams of a capture go to: the lidar data port
     (Velodyne 2368, Ouster 7502 by default; position, IMU packets go elsewhere and are fewer).
 
-    Raises :class:`PcapError` as :func:`read_pcap` does, and for a capture without UDP packets."""
-    ports = collections.Counter(port for port, _, _ in itertools.islice(_datagrams(Path(path)), probe))
+    Raises :class:`PcapError` as :func:`read_pcap` does (corrupt bytes only before any UDP packet: the ports of
+    those before them count), and for a capture without UDP packets."""
+    ports: collections.Counter = collections.Counter()
+    try:
+        ports.update(port for port, _, _ in itertools.islice(_datagrams(Path(path)), probe))
+    except PcapError:
+        if not ports:
+            raise
     if not ports:
         raise PcapError(f"{path}: no UDP packets in the capture")
     return ports.most_common(1)[0][0]

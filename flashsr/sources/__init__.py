@@ -21,7 +21,7 @@ import struct
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Iterator, NamedTuple
 
 import numpy as np
 
@@ -30,6 +30,7 @@ from flashsr.sensors import Sensor
 
 CAPTURE_SUFFIXES = (".pcap",)
 _PCAP_MAGICS = {b"\xd4\xc3\xb2\xa1": "<", b"\xa1\xb2\xc3\xd4": ">", b"\x4d\x3c\xb2\xa1": "<", b"\xa1\xb2\x3c\x4d": ">"}
+_NANOSECOND_MAGICS = (b"\x4d\x3c\xb2\xa1", b"\xa1\xb2\x3c\x4d")
 _PCAPNG_MAGIC = b"\x0a\x0d\x0d\x0a"
 
 
@@ -77,12 +78,15 @@ class Capture:
         sensor: the sensor's full-resolution layout (known on opening).
         kind: ``"velodyne"`` or ``"ouster"``.
         partial_dropped: partial rotations dropped by the last complete pass (None before one).
+        corruption: where the file stops being a pcap (:meth:`PcapLayout.corruption`), None for a whole file: a
+            pass yields the rotations before it, then raises :class:`CaptureError` naming it.
     """
 
     def __init__(self, path: Path, sensor: Sensor, kind: str,
                  decode: Callable[[DecodeStats], Iterator[Rotation]]):
         self.path, self.sensor, self.kind = path, sensor, kind
         self.partial_dropped: int | None = None
+        self.corruption: str | None = None
         self._total: int | None = None
         self._decode = decode
 
@@ -92,6 +96,8 @@ class Capture:
             yield from self._decode(stats)
         except ValueError as e:
             raise CaptureError(self.path, str(e)) from None
+        if self.corruption is not None:
+            raise CaptureError(self.path, self.corruption)
         self.partial_dropped, self._total = stats.partial_dropped, stats.rotations
 
     @property
@@ -124,12 +130,33 @@ def find_metadata(path: "str | Path") -> Path | None:
     return max(found, key=lambda p: len(p.stem)) if found else None
 
 
-def check_pcap(path: "str | Path") -> int:
-    """Check that ``path`` is a whole classic pcap file; returns its number of packet records.
+#: Largest record a pcap writer produces (libpcap's ``MAXIMUM_SNAPLEN``), bytes; a header saying more is corrupt.
+_MAX_RECORD = 262144
 
-    Raises :class:`CaptureError` for a missing or empty file, pcapng or any other format, a file cut off inside a
-    record, and a pcap without packets.
-    """
+
+class PcapLayout(NamedTuple):
+    """What :func:`pcap_layout` found in a pcap of ``size`` bytes: ``records`` whole packet records, then
+    ``corrupt_at`` (the byte offset of the first record header that is not one) or ``truncated`` (why the last
+    record is cut off), or neither for a whole file."""
+
+    records: int
+    size: int
+    corrupt_at: int | None = None
+    truncated: str | None = None
+
+    def corruption(self) -> str | None:
+        """The problem to report for a capture read up to :attr:`corrupt_at` (None where there is none)."""
+        if self.corrupt_at is None:
+            return None
+        return (f"corrupt record at byte offset {self.corrupt_at} (not a pcap record header; the "
+                f"{self.size - self.corrupt_at} bytes from there were not read)")
+
+
+def pcap_layout(path: "str | Path") -> PcapLayout:
+    """Walk the record headers of the classic pcap ``path`` up to the first that is not one (lengths or a
+    sub-second field no pcap writer produces: garbage written into the file) or a record cut off by the end of
+    the file. Raises :class:`CaptureError` for a missing file, pcapng, any other format and a pcap without
+    packets."""
     path = Path(path)
     if not path.is_file():
         raise CaptureError(path, "no such file")
@@ -143,20 +170,42 @@ def check_pcap(path: "str | Path") -> int:
                                      "expected the pcap magic a1b2c3d4 or a1b23c4d)")
         if size == 24:
             raise CaptureError(path, "pcap holds no packets")
-        order = _PCAP_MAGICS[head[:4]]
+        order, subsecond = _PCAP_MAGICS[head[:4]], 10**9 if head[:4] in _NANOSECOND_MAGICS else 10**6
         with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
             offset, records = 24, 0
             while offset < size:
                 if offset + 16 > size:
-                    raise CaptureError(path, f"truncated: packet record {records} header ends past the end of the "
-                                             f"file ({size} bytes); the capture was cut off")
-                (incl,) = struct.unpack_from(order + "I", buf, offset + 8)
+                    return PcapLayout(records, size, truncated=f"truncated: packet record {records} header ends "
+                                      f"past the end of the file ({size} bytes); the capture was cut off")
+                _, fraction, incl, orig = struct.unpack_from(order + "4I", buf, offset)
+                if not (0 < incl <= min(orig, _MAX_RECORD) and fraction < subsecond):
+                    return PcapLayout(records, size, corrupt_at=offset)
+                if offset + 16 + incl > size:
+                    return PcapLayout(records, size, truncated=f"truncated: packet record {records} ends at byte "
+                                      f"{offset + 16 + incl}, past the end of the file ({size} bytes); the capture "
+                                      "was cut off")
                 offset += 16 + incl
-                if offset > size:
-                    raise CaptureError(path, f"truncated: packet record {records} ends at byte {offset}, past the end "
-                                             f"of the file ({size} bytes); the capture was cut off")
                 records += 1
-    return records
+    return PcapLayout(records, size)
+
+
+def check_pcap(path: "str | Path") -> PcapLayout:
+    """:func:`pcap_layout`, also refusing (:class:`CaptureError`) a file cut off inside its last record and
+    corrupt bytes before the first packet.
+
+    Corrupt bytes after some packets are returned as :attr:`PcapLayout.corrupt_at`. Decision: the capture is read
+    up to there and then fails (:class:`Capture` raises after the rotations before it; ``flashsr upsample`` writes
+    those and exits 1, ``flashsr stream`` publishes them and exits 1); there is no resynchronisation past the
+    garbage, because the packets are read by the decoders' own pcap readers (velodyne_decoder's; ouster-sdk's,
+    which reassembles IP fragments), which stop at the corruption: finding the next record here would not make
+    them read it.
+    """
+    layout = pcap_layout(path)
+    if layout.truncated:
+        raise CaptureError(path, layout.truncated)
+    if layout.corrupt_at is not None and not layout.records:
+        raise CaptureError(path, f"{layout.corruption()}: no packet before it")
+    return layout
 
 
 def open_capture(path: "str | Path", *, sensor: str | None = None,
@@ -177,7 +226,14 @@ def open_capture(path: "str | Path", *, sensor: str | None = None,
     path = Path(path)
     if not is_capture(path):
         raise CaptureError(path, f"not a capture file (expected {', '.join(CAPTURE_SUFFIXES)})")
-    check_pcap(path)
+    corruption = check_pcap(path).corruption()
+    capture = _open_decoder(path, sensor, metadata)
+    capture.corruption = corruption
+    return capture
+
+
+def _open_decoder(path: Path, sensor: str | None, metadata: "str | Path | None") -> Capture:
+    """The :class:`Capture` of a checked pcap: Velodyne from its packets, else Ouster with its metadata."""
     from flashsr.sources import ouster, velodyne
 
     meta = Path(metadata) if metadata is not None else None

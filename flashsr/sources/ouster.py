@@ -13,6 +13,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
+from flashsr.errors import first_line
 from flashsr.sensors import Sensor
 from flashsr.sources import Capture, CaptureError, DecodeStats, Rotation
 
@@ -34,7 +35,7 @@ def sensor_info(metadata: str):
     try:
         return _core().SensorInfo(metadata)
     except RuntimeError as e:
-        raise ValueError(f"not valid Ouster metadata ({e})") from None
+        raise ValueError(f"not valid Ouster metadata ({first_line(e)})") from None
 
 
 def sensor_from_ouster_metadata(metadata: str, name: str | None = None, *, width: int | None = None,
@@ -84,6 +85,7 @@ def open_pcap(path: Path, metadata: Path) -> Capture:
         layout = _layout(text)
     except (ValueError, UnicodeDecodeError) as e:
         raise CaptureError(path, f"metadata {metadata.name}: {e}") from None
+    _check_packet_size(path, metadata, info)
 
     def decode(stats: DecodeStats) -> Iterator[Rotation]:
         from ouster.sdk import pcap
@@ -93,6 +95,23 @@ def open_pcap(path: Path, metadata: Path) -> Capture:
         yield from _rotations(packets, info, layout, stats, path.name)
 
     return Capture(path, layout, "ouster", decode)
+
+
+def _check_packet_size(path: Path, metadata: Path, info, probe: int = 1000) -> None:
+    """Refuse metadata whose lidar packet size is not among the UDP payload sizes of the first ``probe`` packets
+    of the capture (IP fragments reassembled by the SDK): another sensor's or another profile's metadata."""
+    from ouster.sdk.pcap import pcap
+
+    core = _core()
+    want = core.PacketFormat(info).lidar_packet_size
+    sizes = sorted({size for stream in pcap._packet_info_stream(str(path), probe).udp_streams.values()
+                    for size in dict(stream.payload_size_counts)})
+    if want not in sizes:
+        raise CaptureError(path, f"metadata {metadata.name} does not fit the capture: it describes lidar packets of "
+                                 f"{want} bytes ({info.format.udp_profile_lidar} profile, {info.format.pixels_per_column}"
+                                 f" x {info.format.columns_per_frame}); the capture's UDP payloads are of "
+                                 f"{', '.join(map(str, sizes)) or 'no'} bytes; pass --metadata the JSON of the sensor "
+                                 "that recorded it")
 
 
 def decode_packets(packets: Iterable[bytes], metadata: str, *, stats: DecodeStats | None = None
