@@ -13,6 +13,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from mcap.reader import make_reader
 
 from flashsr.cli import main
 from flashsr.commands.stream import STREAM_THREADS
@@ -80,6 +81,10 @@ def test_loop_replays_the_capture_n_times_and_threads_are_restored(real_data, tm
         runs[loops] = _summary(captured.out)
     assert runs[3]["packets"] == 3 * runs[1]["packets"] == 3 * 876
     assert runs[3]["frames"] >= 3 * runs[1]["frames"]
+    with open(tmp_path / "loop1.mcap", "rb") as f:  # the clouds' frame: velodyne_pointcloud's, not a table name
+        clouds = [m.data for _, _, m in make_reader(f).iter_messages()]
+    assert len(clouds) == runs[1]["upsampled"] and all(b"\x12\x08velodyne" in c and b"hdl32e" not in c
+                                                        for c in clouds)
 
 
 @pytest.mark.parametrize("argv, message", [

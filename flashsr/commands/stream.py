@@ -29,6 +29,9 @@ from flashsr.commands._errors import (UsageError, WorkError, add_amp, add_output
 from flashsr.errors import interrupted_exit_code, stop_signals
 
 VELODYNE_PORT, OUSTER_PORT = 2368, 7502
+#: The clouds' frame by default, as the ROS drivers name it: velodyne_pointcloud's ``velodyne``, ouster-ros'
+#: ``os_sensor`` (the frame the metadata's lidar-to-sensor transform leads to, which the decoded points are in).
+FRAME_IDS = {"velodyne": "velodyne", "ouster": "os_sensor"}
 #: The model's threads by default: one. On 2 cores, torch's default of one per core competes with the receive
 #: and decode threads (benchmarks/README.md, "Live streaming").
 STREAM_THREADS = 1
@@ -58,7 +61,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--foxglove", nargs="?", const="8765", default=None, metavar="[HOST:]PORT",
                    help="serve the clouds to Foxglove over WebSocket (default 127.0.0.1:8765)")
     p.add_argument("--sparse", action="store_true", help="also publish the input cloud (/flashsr/points_sparse)")
-    p.add_argument("--frame-id", default=None, help="frame_id of the clouds (default: the sensor's name)")
+    p.add_argument("--frame-id", default=None,
+                   help="frame_id of the clouds (default: the drivers' frames, 'velodyne' for a Velodyne, "
+                        "'os_sensor' for an Ouster: the points are in the sensor frame)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the model before the first packet (tens of seconds on a small CPU), then "
@@ -238,7 +243,7 @@ def _run(args: argparse.Namespace, stop: stop_signals, threads: int) -> int:
           f"{', '.join(sinks)}; Ctrl-C (or SIGTERM) to stop", file=sys.stderr)
     on_frame = (lambda frame: print(frame.line(), file=sys.stderr)) if args.verbose else None
     try:
-        stats = live.run(receiver, decode, upsampler, publisher, policy=args.policy, frame_id=args.frame_id,
+        stats = live.run(receiver, decode, upsampler, publisher, policy=args.policy, frame_id=args.frame_id or FRAME_IDS[family],
                          replay_packets=_looped(args.pcap, port, args.loop) if args.pcap else None,
                          realtime=args.rate == "realtime", on_frame=on_frame)
     except Exception as e:  # noqa: BLE001 - a failed stream is one line; what was published is kept
