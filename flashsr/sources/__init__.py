@@ -4,9 +4,10 @@ A capture is read lazily, one :class:`Rotation` (one full 360-degree sweep) at a
 with ``velodyne_decoder`` (:mod:`flashsr.sources.velodyne`), Ouster packets with ``ouster.sdk`` and the sensor's
 metadata JSON (:mod:`flashsr.sources.ouster`); both need the ``sensors`` extra (``pip install 'flashsr[sensors]'``).
 
-Rotations that do not cover a full sweep (a capture that starts or ends mid-rotation, a gap in the packets) are
-dropped, never mixed in, and counted: :attr:`Capture.partial_dropped` after a pass, ``DecodeStats`` for the packet
-level decoders. Point conventions follow the decoded scans in ``shared/data/real`` (its README):
+Rotations that do not cover a full sweep (a capture that starts or ends mid-rotation, lost packets) are dropped,
+never mixed in, and counted by cause (:mod:`flashsr.sources.assembly`): :attr:`Capture.stats` after a pass,
+``DecodeStats`` for the packet level decoders. Point conventions follow the decoded scans in ``shared/data/real``
+(its README):
 
 - points ``(N, 5)`` float32: x, y, z metres in the sensor frame, intensity (Velodyne 0-255; Ouster reflectivity),
   ring (Velodyne: velodyne_decoder's ring, 0 = lowest laser; Ouster: image row, 0 = top beam);
@@ -63,10 +64,42 @@ class Rotation:
 
 @dataclass
 class DecodeStats:
-    """Counts kept by the packet decoders while they run: complete ``rotations`` yielded, ``partial_dropped``."""
+    """Counts kept by the packet decoders while they run (:mod:`flashsr.sources.assembly`): complete ``rotations``
+    yielded; rotations dropped: ``partial_dropped`` (cut by the start or end of the packets or a sensor restart),
+    ``incomplete_dropped`` (azimuth coverage under 95%), ``gap_dropped`` (a hole over 10 degrees); packets dropped:
+    ``invalid_packets`` (not the sensor's: garbage, wrong header or factory bytes), ``duplicate_packets``,
+    ``late_packets`` (arrived after their rotation was judged); sensor ``restarts`` (its clock or frame id went
+    back)."""
 
     rotations: int = 0
     partial_dropped: int = 0
+    incomplete_dropped: int = 0
+    gap_dropped: int = 0
+    invalid_packets: int = 0
+    duplicate_packets: int = 0
+    late_packets: int = 0
+    restarts: int = 0
+
+    @property
+    def dropped(self) -> int:
+        """Rotations dropped, every cause."""
+        return self.partial_dropped + self.incomplete_dropped + self.gap_dropped
+
+    def __iadd__(self, other: "DecodeStats") -> "DecodeStats":
+        for name in self.__dataclass_fields__:
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+        return self
+
+    def summary(self) -> str:
+        """``partial rotations dropped N``, then each other cause that occurred with its count."""
+        from flashsr.sources.assembly import MAX_GAP_DEG, MIN_COVERAGE
+
+        causes = ((f"incomplete rotations (coverage < {MIN_COVERAGE:.0%}) dropped", self.incomplete_dropped),
+                  (f"rotations with a gap > {MAX_GAP_DEG:g}\N{DEGREE SIGN} dropped", self.gap_dropped),
+                  ("invalid packets", self.invalid_packets), ("duplicate packets", self.duplicate_packets),
+                  ("late packets", self.late_packets), ("sensor restarts", self.restarts))
+        return ", ".join([f"partial rotations dropped {self.partial_dropped}"]
+                         + [f"{label} {n}" for label, n in causes if n])
 
 
 class Capture:
@@ -77,12 +110,14 @@ class Capture:
         sensor: the sensor's full-resolution layout (known on opening).
         kind: ``"velodyne"`` or ``"ouster"``.
         partial_dropped: partial rotations dropped by the last complete pass (None before one).
+        stats: the :class:`DecodeStats` of the last complete pass, every cause (None before one).
     """
 
     def __init__(self, path: Path, sensor: Sensor, kind: str,
                  decode: Callable[[DecodeStats], Iterator[Rotation]]):
         self.path, self.sensor, self.kind = path, sensor, kind
         self.partial_dropped: int | None = None
+        self.stats: DecodeStats | None = None
         self._total: int | None = None
         self._decode = decode
 
@@ -92,7 +127,7 @@ class Capture:
             yield from self._decode(stats)
         except ValueError as e:
             raise CaptureError(self.path, str(e)) from None
-        self.partial_dropped, self._total = stats.partial_dropped, stats.rotations
+        self.partial_dropped, self._total, self.stats = stats.partial_dropped, stats.rotations, stats
 
     @property
     def rotations_total(self) -> int:

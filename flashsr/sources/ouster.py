@@ -1,7 +1,14 @@
 """Ouster UDP lidar packets + metadata JSON -> full rotations, decoded with ``ouster.sdk`` (1.0).
 
-Packets are batched into frames by the SDK's ``FrameBatcher``; a frame is complete when every column of it arrived
-(``LidarFrame.complete()``): others (a capture starting or ending mid-frame, lost packets) are dropped and counted.
+Packets are checked before use: the packet's ``init_id`` and serial number those of the metadata (the SDK's
+``LidarPacket.validate``; legacy packets carry neither), its columns' measurement ids consecutive and below the
+metadata's columns per frame, and (legacy) every column of the same frame id; others are dropped and counted
+(``invalid_packets``). Frames are cut by :class:`flashsr.sources.assembly.Assembler` on the frame id: a packet of
+the frame before the newest still joins it (a reordered pair at the frame boundary); a frame id going back by more
+than one is a sensor restart, which ends the frame in progress (dropped as partial unless already complete); a
+duplicate column is dropped; a frame is published only if its azimuth coverage (columns received) passes the
+assembler's test, so a frame may miss a few scattered packets (their columns hold no points) but never a sector.
+The frame's packets, in column order, are batched by the SDK's ``FrameBatcher``.
 Points are the staggered frame's pixels with range > 0, in row-major order, in the sensor frame (``XYZLut``), with
 reflectivity as intensity and the row (0 = top beam) as ring; ``image`` is the destaggered range in metres. Only the
 first return is read.
@@ -15,6 +22,7 @@ import numpy as np
 
 from flashsr.sensors import Sensor
 from flashsr.sources import Capture, CaptureError, DecodeStats, Rotation
+from flashsr.sources.assembly import Assembler
 
 #: Range the flashsr sensor of a product line keeps, metres: above the datasheet maximum range (OS0 100 m,
 #: OS1 200 m, OS2 400 m) so that no return the sensor reports is blanked by a projection.
@@ -125,27 +133,63 @@ def decode_packets(packets: Iterable[bytes], metadata: str, *, stats: DecodeStat
 
 
 def _rotations(packets: Iterable, info, sensor: Sensor, stats: DecodeStats, source: str) -> Iterator[Rotation]:
-    """Batch lidar packets into frames; yield the complete ones as rotations, count the others."""
+    """Assemble lidar packets into frames (:func:`assemble`); yield the complete ones as rotations."""
     core = _core()
-    batcher = core.FrameBatcher(info)
     lut = core.XYZLut(info)
-    frame, seen = core.LidarFrame(info), False
+    seen = [0]
+
+    def counted() -> Iterator:
+        for packet in packets:
+            seen[0] += 1
+            yield packet
+
+    for batch in assemble(counted(), info, stats):
+        batcher, frame = core.FrameBatcher(info), core.LidarFrame(info)
+        for packet in batch:
+            batcher.batch(packet, frame)
+        yield _finish(frame, info, lut, sensor, stats)
+    size = core.PacketFormat(info).lidar_packet_size
+    if not seen[0]:
+        raise ValueError(f"no Ouster lidar packets of {size} bytes (the metadata's {info.format.udp_profile_lidar} "
+                         f"profile) in {source}; is it the right metadata?")
+    if stats.invalid_packets == seen[0]:
+        raise ValueError(f"none of the {seen[0]} Ouster lidar packets of {size} bytes in {source} fits the metadata "
+                         "(init_id, serial number or column ids differ); is it the metadata of this sensor session?")
+
+
+def assemble(packets: Iterable, info, stats: DecodeStats) -> Iterator[list]:
+    """The complete frames of a stream of ``ouster.sdk`` ``LidarPacket`` (see the module doc), each as its packets
+    in column order; the packets and frames dropped are counted in ``stats`` by cause."""
+    core = _core()
+    fmt = core.PacketFormat(info)
+    width, per_packet = info.format.columns_per_frame, fmt.columns_per_packet
+    legacy = info.format.udp_profile_lidar == core.UDPProfileLidar.LEGACY
+    assembler, ids = Assembler(width, stats), np.arange(per_packet)
+    newest = index = None  # frame id of the newest frame, its sweep index
     for packet in packets:
-        seen = True
-        if batcher.batch(packet, frame):
-            yield from _finish(frame, info, lut, sensor, stats)
-            frame = core.LidarFrame(info)
-    if not seen:
-        raise ValueError(f"no Ouster lidar packets of {core.PacketFormat(info).lidar_packet_size} bytes (the "
-                         f"metadata's {info.format.udp_profile_lidar} profile) in {source}; is it the right metadata?")
-    if frame.frame_id >= 0:  # a fresh frame has id -1
-        yield from _finish(frame, info, lut, sensor, stats)
+        column = fmt.packet_header(core.ColHeader.MEASUREMENT_ID, packet.buf)
+        frame_id = fmt.frame_id(packet.buf)
+        valid = (column[-1] < width and np.array_equal(column - column[0], ids)
+                 and (bool((fmt.packet_header(core.ColHeader.FRAME_ID, packet.buf) == frame_id).all()) if legacy
+                      else packet.validate(info, fmt) == core.PacketValidationFailure.NONE))
+        if not valid:
+            stats.invalid_packets += 1
+            continue
+        if newest is not None:
+            step = (frame_id - newest + 32768) % 65536 - 32768
+            if step < -1:  # the frame id went back: the sensor restarted
+                stats.restarts += 1
+                yield from assembler.flush(cut=True)
+                newest = None
+        if newest is None:
+            newest, index, step = frame_id, 0, 0
+        elif step > 0:
+            newest, index = frame_id, index + step
+        yield from assembler.add(index + min(step, 0), int(column[-1]), packet, -1)
+    yield from assembler.flush(cut=True)
 
 
-def _finish(frame, info, lut, sensor: Sensor, stats: DecodeStats) -> Iterator[Rotation]:
-    if not frame.complete():
-        stats.partial_dropped += 1
-        return
+def _finish(frame, info, lut, sensor: Sensor, stats: DecodeStats) -> Rotation:
     core = _core()
     rng = frame.field(core.ChanField.RANGE)
     hit = rng > 0
@@ -155,6 +199,7 @@ def _finish(frame, info, lut, sensor: Sensor, stats: DecodeStats) -> Iterator[Ro
     points = np.column_stack([lut(rng)[hit], refl, rows]).astype(np.float32)
     stamps = np.asarray(frame.timestamp, dtype=np.float64) * 1e-9
     image = core.destagger(info, rng).astype(np.float32) / np.float32(1000.0)
-    yield Rotation(points, stamps[cols], float(stamps[frame.get_first_valid_column()]), sensor, stats.rotations,
-                   image)
+    rotation = Rotation(points, stamps[cols], float(stamps[frame.get_first_valid_column()]), sensor,
+                        stats.rotations, image)
     stats.rotations += 1
+    return rotation
