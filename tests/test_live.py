@@ -159,7 +159,7 @@ def test_realtime_replay_publishes_every_rotation(hdl32, upsampler, tmp_path):
         publisher.close()
         receiver.close()
     n = len(reference)
-    assert n == 5 and (stats.frames_in, stats.upsampled, stats.dropped, stats.partial) == (n, n, 0, 1)
+    assert n == 5 and (stats.frames_in, stats.upsampled, stats.dropped, stats.decoded.partial_dropped) == (n, n, 0, 1)
     assert stats.packets == stats.packets_sent == 876 and len(stats.latencies_s) == n
     assert [f.index for f in frames] == list(range(n))
     assert [len(m.data) // 16 for m in sparse] == [len(r.points) for r in reference] == [f.points_in for f in frames]

@@ -32,7 +32,7 @@ def test_every_capture_upsamples_to_full_rotations_that_keep_the_decoded_points(
     np.testing.assert_array_equal(dense[: len(ref), :5], ref)  # ... after the rotation's own points, bit for bit
     assert (dense[: len(ref), 5] == 1).all() and ((dense[len(ref):, 5] > 0) & (dense[len(ref):, 5] <= 1)).all()
     text = capsys.readouterr().out
-    assert f"written {len(files)} rotation(s), skipped 0 existing" in text and "partial one(s) dropped" in text
+    assert f"written {len(files)} rotation(s), skipped 0 existing" in text and "partial rotations dropped" in text
     assert main(args) == 0  # a rerun resumes: every finished rotation is kept
     assert f"written 0 rotation(s), skipped {len(files)} existing" in capsys.readouterr().out
 

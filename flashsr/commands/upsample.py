@@ -22,7 +22,7 @@ from flashsr.infer import SensorMismatch, Upsampler, target_sensor
 from flashsr.io import output_name, write_scan
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.sensors import Sensor
-from flashsr.sources import CaptureError, is_bag, is_capture, rotation_name
+from flashsr.sources import CaptureError, DecodeStats, is_bag, is_capture, rotation_name
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -161,7 +161,8 @@ def _run_captures(args: argparse.Namespace) -> int:
         raise UsageError(f"two captures have the same name ({', '.join(stems)}); their outputs would collide")
     upsampler = _load(args, None)
     targets = [_target(upsampler, c.sensor, args) for c in captures]
-    written = skipped = partial = 0
+    written = skipped = 0
+    dropped = DecodeStats()
     for capture, stem, target in zip(captures, stems, targets):
         bar = tqdm(desc=stem, unit="rotation", disable=None)
         pending: list = []
@@ -193,11 +194,11 @@ def _run_captures(args: argparse.Namespace) -> int:
             raise WorkError(f"{first_line(e)}; {done}") from None
         finally:
             bar.close()
-        partial += capture.partial_dropped or 0
+        dropped += capture.stats
         print(f"{capture.path}: {capture.sensor.name}, {capture.rotations_total} complete rotation(s), "
-              f"{capture.partial_dropped} partial one(s) dropped, up-sampled onto {target.name} "
+              f"{capture.stats.summary()}, up-sampled onto {target.name} "
               f"({target.beams} x {target.width})")
-    print(f"written {written} rotation(s), skipped {skipped} existing, partial rotations dropped {partial} (in {out})")
+    print(f"written {written} rotation(s), skipped {skipped} existing, {dropped.summary()} (in {out})")
     return 0
 
 

@@ -2,9 +2,12 @@
 policy of :mod:`flashsr.stream`, published to Foxglove and/or MCAP (:mod:`flashsr.live.publish`).
 
 Threads: a receiver thread reads the socket (:class:`~flashsr.live.udp.UdpReceiver`) and decodes the packets
-into rotations (:mod:`flashsr.sources`, which drops and counts partial ones) and stamps each with the receipt
-time (the kernel's, :mod:`flashsr.live.udp`) of the last packet the decoder read before yielding it: the packet
-that completed the rotation, its last one. The calling thread up-samples and publishes them through :func:`flashsr.stream.apply_policy`
+into rotations (:mod:`flashsr.sources`: packets checked, reordered ones put back in place, duplicates dropped,
+rotations without full azimuth coverage dropped, each counted by cause; :mod:`flashsr.sources.assembly`) and
+stamps each with the receipt time (the kernel's, :mod:`flashsr.live.udp`) of the last packet the decoder read
+before yielding it: the packet that released the rotation, :data:`~flashsr.sources.assembly.HOLD_PACKETS` packets
+after its last one (a late packet of it may still come until then). The calling thread up-samples and publishes
+them through :func:`flashsr.stream.apply_policy`
 (``"drop-oldest"``: always the newest complete rotation, older waiting ones dropped; ``"block"``: every one).
 A pcap replay runs in a third thread and sends the capture to the receiver over loopback
 (:func:`~flashsr.live.udp.replay`).
@@ -29,7 +32,7 @@ from flashsr.sources import DecodeStats, Rotation
 from flashsr.stream import Policy, apply_policy
 
 #: ``decode(packets, stats) -> complete rotations``: a packet decoder of :mod:`flashsr.sources` over received
-#: datagrams, counting rotations and dropped partial ones in ``stats``.
+#: datagrams, counting rotations, and the rotations and packets it dropped by cause, in ``stats``.
 Decoder = Callable[[Iterator[Packet], DecodeStats], Iterator[Rotation]]
 
 
@@ -135,15 +138,16 @@ class FrameLog:
 @dataclass
 class LiveStats:
     """Counts of a stream: complete rotations received (``frames_in``), ``upsampled`` (each also published),
-    ``dropped`` by the policy, ``partial`` rotations dropped (cut by the start or end), datagrams received and,
-    for a replay, sent; per-frame latencies (s); the interrupt that ended it, if one did (Ctrl-C's
-    ``KeyboardInterrupt``, or :class:`flashsr.errors.Stopped` for SIGTERM/SIGHUP under
+    ``dropped`` by the policy, the decoder's counts (``decoded``: rotations it dropped, as partial, incomplete or
+    with a gap, and packets it dropped, as invalid, duplicate or late; :class:`~flashsr.sources.DecodeStats`),
+    datagrams received and, for a replay, sent; per-frame latencies (s); the interrupt that ended it, if one did
+    (Ctrl-C's ``KeyboardInterrupt``, or :class:`flashsr.errors.Stopped` for SIGTERM/SIGHUP under
     :class:`flashsr.errors.stop_signals`)."""
 
     frames_in: int = 0
     upsampled: int = 0
     dropped: int = 0
-    partial: int = 0
+    decoded: DecodeStats = field(default_factory=DecodeStats)
     packets: int = 0
     packets_sent: int | None = None
     latencies_s: list[float] = field(default_factory=list)
@@ -160,8 +164,8 @@ class LiveStats:
                    f"{lat.max():.1f} ms" if lat.size else "no latency (nothing published)")
         lost = (f", {self.packets_sent - self.packets} of {self.packets_sent} replayed packets lost"
                 if self.packets_sent is not None and self.packets_sent > self.packets else "")
-        return (f"frames in {self.frames_in}, up-sampled {self.upsampled}, dropped {self.dropped}, partial "
-                f"rotations dropped {self.partial}; {latency}; {self.packets} packets{lost}"
+        return (f"frames in {self.frames_in}, up-sampled {self.upsampled}, dropped {self.dropped}, "
+                f"{self.decoded.summary()}; {latency}; {self.packets} packets{lost}"
                 + (f" ({_stopped_by(self.interrupt)})" if self.interrupted else ""))
 
 
@@ -178,17 +182,14 @@ def _receive(receiver: UdpReceiver, decode: Decoder, rotations: _Rotations, stat
             stats.packets += 1
             yield packet
 
-    decoded = DecodeStats()
     try:
-        for rotation in decode(packets(), decoded):
+        for rotation in decode(packets(), stats.decoded):
             stats.frames_in += 1
             rotations.put(rotation, last[0])
     except BaseException as e:  # noqa: BLE001 - handed to the main thread, which raises it
         rotations.close(e)
     else:
         rotations.close()
-    finally:
-        stats.partial = decoded.partial_dropped
 
 
 def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publisher, *,
