@@ -35,7 +35,7 @@ from flashsr.infer import SensorMismatch, Upsampler, kept_rows, target_sensor
 from flashsr.io import ScanFileError, output_name, remove_stale_temps, write_scan
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.sensors import Sensor
-from flashsr.sources import Capture, CaptureError, is_bag, is_capture, rotation_name
+from flashsr.sources import Capture, CaptureError, DecodeStats, is_bag, is_capture, rotation_name
 from flashsr.sources.driver_fields import DenseCloud, dense_fields
 
 
@@ -211,14 +211,16 @@ def _run_captures(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> i
                          "collide")
     upsampler = _load(args, None)
     targets = [_target(upsampler, c.sensor, args) for c, _ in captures]
-    written = skipped = partial = 0
+    written = skipped = 0
+    dropped = DecodeStats()
     for (capture, folder), target in zip(captures, targets):
         done, skips = _upsample_capture(upsampler, capture, folder, target, args, written)
-        written, skipped, partial = written + done, skipped + skips, partial + (capture.partial_dropped or 0)
+        written, skipped = written + done, skipped + skips
+        dropped += capture.stats
         print(f"{capture.path}: {capture.sensor.name}, {capture.rotations_total} complete rotation(s), "
-              f"{capture.partial_dropped} partial one(s) dropped, up-sampled onto {target.name} "
+              f"{capture.stats.summary()}, up-sampled onto {target.name} "
               f"({target.beams} x {target.width})")
-    print(f"written {written} rotation(s), skipped {skipped} existing, partial rotations dropped {partial} (in {out})")
+    print(f"written {written} rotation(s), skipped {skipped} existing, {dropped.summary()} (in {out})")
     return 0
 
 
