@@ -151,10 +151,11 @@ def target_sensor(upsampler: "Upsampler", source: Sensor, drop_beams: int | None
     return target
 
 
-def model_for(source: Sensor, factor: int = 4) -> str:
-    """The shipped model trained for ``source`` made ``factor`` times denser, else ``bilinear_skip`` (the
-    strongest interpolation, which fits every sensor): the default model of sensor streams."""
-    return next(iter(shipped_for(source.high_res(factor))), BASELINES[0])
+def model_for(source: Sensor, factor: int = 4, drop_beams: int | None = None) -> str:
+    """The shipped model trained for ``source`` made ``factor`` times denser (with ``drop_beams``: for
+    ``source`` itself, thinned to every ``drop_beams``-th row), else ``bilinear_skip`` (the strongest
+    interpolation, which fits every sensor): the default model of sensor streams."""
+    return next(iter(shipped_for(source if drop_beams else source.high_res(factor))), BASELINES[0])
 
 
 def model_upscale(model: nn.Module, default: int = 4) -> int:

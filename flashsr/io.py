@@ -251,6 +251,32 @@ def xyzi_fields(points: np.ndarray, confidence: bool = False) -> tuple[tuple[str
     return names, out
 
 
+def point_records(points: np.ndarray, confidence: bool = False, ring: np.ndarray | None = None,
+                  time_s: np.ndarray | None = None) -> tuple[list[tuple[str, str, int]], np.ndarray]:
+    """The packed records a cloud message carries: :func:`xyzi_fields` (float32 x, y, z, intensity[, confidence]),
+    then ``ring`` as uint16 (2 bytes of padding keep the next field aligned) and ``time`` as float32 s where
+    given, as velodyne_pointcloud and ouster-ros publish them. Returns ``([(name, "<f4" | "<u2", byte offset)],
+    records)``, ``records`` a structured array whose ``itemsize`` is the point stride."""
+    names, pts = xyzi_fields(points, confidence)
+    layout = [(n, "<f4", 4 * i) for i, n in enumerate(names)]
+    end = 4 * len(names)
+    if ring is not None:
+        layout.append(("ring", "<u2", end))
+        end += 4
+    if time_s is not None:
+        layout.append(("time", "<f4", end))
+        end += 4
+    records = np.zeros(len(pts), np.dtype({"names": [n for n, _, _ in layout], "formats": [f for _, f, _ in layout],
+                                           "offsets": [o for _, _, o in layout], "itemsize": end}))
+    for i, n in enumerate(names):
+        records[n] = pts[:, i]
+    if ring is not None:
+        records["ring"] = ring
+    if time_s is not None:
+        records["time"] = time_s
+    return layout, records
+
+
 def _field_names(columns: int, confidence: bool = False) -> list[str]:
     """Names of the columns flashsr writes: x, y, z, intensity, extra0, extra1, ..., and ``confidence`` for the
     last column of an up-sampled cloud (``confidence=True``)."""

@@ -163,19 +163,22 @@ def test_realtime_replay_publishes_every_rotation(hdl32, upsampler, tmp_path):
     assert stats.packets == stats.packets_sent == 876 and len(stats.latencies_s) == n
     assert [f.index for f in frames] == list(range(n))
     assert [len(m.data) // 16 for m in sparse] == [len(r.points) for r in reference] == [f.points_in for f in frames]
-    assert [len(m.data) // 20 for m in dense] == [f.points_out for f in frames]  # x, y, z, intensity, confidence
+    assert [len(m.data) // 28 for m in dense] == [f.points_out for f in frames]  # + confidence, ring, time
     assert all(f.points_out > 1.5 * f.points_in and 0 < f.compute_s <= f.latency_s < 10 for f in frames)
     first = np.frombuffer(sparse[0].data, np.float32).reshape(-1, 4)
     assert np.array_equal(first, reference[0].points[:, :4])  # the points as decoded from the file
     cloud = dense[0]
-    assert cloud.frame_id == reference[0].sensor.name and cloud.point_stride == 20
+    assert cloud.frame_id == "velodyne" and cloud.point_stride == 28  # velodyne_pointcloud's frame
     assert [(f.name, f.offset, f.type) for f in cloud.fields] == [(c, 4 * i, 7) for i, c in enumerate("xyz")] + [
-        ("intensity", 12, 7), ("confidence", 16, 7)]  # 7: FLOAT32
-    confidence = np.frombuffer(cloud.data, np.float32).reshape(-1, 5)[:, 4]
-    assert (confidence[:len(reference[0].points)] == 1).all() and (confidence > 0).all()
+        ("intensity", 12, 7), ("confidence", 16, 7), ("ring", 20, 3), ("time", 24, 7)]  # 7: FLOAT32, 3: UINT16
+    records = np.frombuffer(cloud.data, np.dtype({"names": ["c", "ring", "t"], "formats": ["<f4", "<u2", "<f4"],
+                                                  "offsets": [16, 20, 24], "itemsize": 28}))
+    n0 = len(reference[0].points)
+    assert (records["c"][:n0] == 1).all() and (records["c"] > 0).all()
+    assert np.array_equal(records["ring"][:n0], 4 * reference[0].points[:, 4])  # the lasers, on the dense layout
+    assert 0 <= records["t"].min() and records["t"].max() < 0.11  # one 10 Hz rotation
     stamps = [m.timestamp.seconds + m.timestamp.nanos * 1e-9 for m in dense]
-    assert np.all(np.diff(stamps) > 0) and stamps[-1] - stamps[0] > 0.2  # receipt times: 4 periods at 10 Hz
-    assert abs(stamps[0] - time.time()) < 60
+    assert np.allclose(stamps, [r.stamp_s for r in reference], atol=1e-6)  # the capture's clock, not the replay's
     assert np.allclose(stamps, [f.stamp_s for f in frames], atol=1e-6)
     recorded = _read_mcap(out)
     assert {t: len(v) for t, v in recorded.items()} == {DENSE_TOPIC: n, SPARSE_TOPIC: n}

@@ -99,3 +99,19 @@ def test_option_mistakes_are_one_line_exit_2(argv, message, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith(f"error: {message}") and err.count("\n") == 1, err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_drop_beams_streams_a_full_resolution_ouster_with_its_shipped_model(real_data, tmp_path, capsys):
+    out = tmp_path / "os1.mcap"
+    assert main(["stream", "--pcap", str(real_data / "pcap" / "ouster_example.pcap"), "--rate", "max", "--policy",
+                 "block", "--drop-beams", "4", "--mcap", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "model tulip_tiny_os1-64 " in captured.err, captured.err
+    published = _summary(captured.out)["upsampled"]
+    with open(out, "rb") as f:
+        clouds = [m.data for _, _, m in make_reader(f).iter_messages()]
+    assert published >= 1 and len(clouds) == published
+    assert all(b"\x12\x09os_sensor" in c for c in clouds)  # ouster-ros' sensor frame
+    assert main(["stream", "--pcap", str(real_data / "pcap" / "ouster_example.pcap"), "--drop-beams", "2",
+                 "--mcap", str(tmp_path / "x.mcap")]) == 2
+    assert "--drop-beams 2: tulip_tiny_os1-64 up-samples by 4" in capsys.readouterr().err

@@ -29,9 +29,6 @@ from flashsr.commands._errors import (UsageError, WorkError, add_amp, add_output
 from flashsr.errors import interrupted_exit_code, stop_signals
 
 VELODYNE_PORT, OUSTER_PORT = 2368, 7502
-#: The clouds' frame by default, as the ROS drivers name it: velodyne_pointcloud's ``velodyne``, ouster-ros'
-#: ``os_sensor`` (the frame the metadata's lidar-to-sensor transform leads to, which the decoded points are in).
-FRAME_IDS = {"velodyne": "velodyne", "ouster": "os_sensor"}
 #: The model's threads by default: one. On 2 cores, torch's default of one per core competes with the receive
 #: and decode threads (benchmarks/README.md, "Live streaming").
 STREAM_THREADS = 1
@@ -55,6 +52,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="checkpoint or model name (default: the shipped model trained for the sensor, when the "
                         "sensor is known before the stream starts (--sensor, --metadata, --pcap), else bilinear_skip)")
     p.add_argument("--rate", choices=["realtime", "max"], default="realtime", help="--pcap replay speed")
+    p.add_argument("--drop-beams", type=int, default=None, metavar="K",
+                   help="the sensor is full-resolution: keep its rows 0::K and up-sample them back onto its own "
+                        "layout (e.g. an OS1-64 with its shipped model tulip_tiny_os1-64, trained at 1/4)")
     p.add_argument("--policy", choices=["drop-oldest", "block"], default="drop-oldest",
                    help="when up-sampling is slower than the sensor: keep the newest rotation, or queue all")
     p.add_argument("--mcap", default=None, metavar="OUT", help="write the clouds to this MCAP file")
@@ -214,8 +214,11 @@ def _run(args: argparse.Namespace, stop: stop_signals, threads: int) -> int:
         known = get_sensor(MODELS[model].sensor) if MODELS[model].sensor else None
     from flashsr.infer import model_for
 
-    name = args.model or (model_for(known) if known else "bilinear_skip")
+    name = args.model or (model_for(known, drop_beams=args.drop_beams) if known else "bilinear_skip")
     upsampler = load_upsampler(name, device=args.device)
+    if args.drop_beams is not None and args.drop_beams != upsampler.factor:
+        raise UsageError(f"--drop-beams {args.drop_beams}: {name} up-samples by {upsampler.factor}; give "
+                         f"--drop-beams {upsampler.factor}")
     apply_output_policy(upsampler, args)
     apply_amp(upsampler, args)
     if args.compile:
@@ -243,7 +246,8 @@ def _run(args: argparse.Namespace, stop: stop_signals, threads: int) -> int:
           f"{', '.join(sinks)}; Ctrl-C (or SIGTERM) to stop", file=sys.stderr)
     on_frame = (lambda frame: print(frame.line(), file=sys.stderr)) if args.verbose else None
     try:
-        stats = live.run(receiver, decode, upsampler, publisher, policy=args.policy, frame_id=args.frame_id or FRAME_IDS[family],
+        stats = live.run(receiver, decode, upsampler, publisher, policy=args.policy, frame_id=args.frame_id,
+                         drop_beams=args.drop_beams,
                          replay_packets=_looped(args.pcap, port, args.loop) if args.pcap else None,
                          realtime=args.rate == "realtime", on_frame=on_frame)
     except Exception as e:  # noqa: BLE001 - a failed stream is one line; what was published is kept

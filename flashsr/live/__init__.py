@@ -29,6 +29,7 @@ from flashsr.live.publish import Publisher
 from flashsr.live.udp import Packet, UdpReceiver, replay
 from flashsr.sensors import Sensor
 from flashsr.sources import DecodeStats, Rotation
+from flashsr.sources.driver_fields import DenseCloud, dense_fields
 from flashsr.stream import Policy, apply_policy
 
 #: ``decode(packets, stats) -> complete rotations``: a packet decoder of :mod:`flashsr.sources` over received
@@ -38,36 +39,52 @@ Decoder = Callable[[Iterator[Packet], DecodeStats], Iterator[Rotation]]
 
 def velodyne_decoder(model: str | None = None) -> Decoder:
     """Velodyne packets (host receipt time as the packet stamp) -> rotations; ``model`` a
-    :data:`flashsr.sources.velodyne.MODELS` name, None: detected from the packets."""
+    :data:`flashsr.sources.velodyne.MODELS` name, None: detected from the packets. Its clouds' frame
+    (``frame_id``): velodyne_pointcloud's ``velodyne``."""
     from flashsr.sources import velodyne
 
-    return lambda packets, stats: velodyne.decode_packets(((p.wall_s, p.data) for p in packets), model=model,
-                                                          stats=stats)
+    def decode(packets: Iterator[Packet], stats: DecodeStats) -> Iterator[Rotation]:
+        return velodyne.decode_packets(((p.wall_s, p.data) for p in packets), model=model, stats=stats)
+    decode.frame_id = "velodyne"
+    return decode
 
 
 def ouster_decoder(metadata: str) -> Decoder:
-    """Ouster lidar packets -> rotations, ``metadata`` the sensor's metadata JSON text."""
+    """Ouster lidar packets -> rotations, ``metadata`` the sensor's metadata JSON text. Its clouds' frame
+    (``frame_id``): ouster-ros' ``os_sensor``, the frame the decoded points are in (the metadata's
+    lidar-to-sensor transform applied)."""
     from flashsr.sources import ouster
 
-    return lambda packets, stats: ouster.decode_packets((p.data for p in packets), metadata, stats=stats)
+    def decode(packets: Iterator[Packet], stats: DecodeStats) -> Iterator[Rotation]:
+        return ouster.decode_packets((p.data for p in packets), metadata, stats=stats)
+    decode.frame_id = "os_sensor"
+    return decode
 
 
 class _RotationUpsampler:
-    """``upsample(rotation) -> (rotation, dense (M, 4) float32)``, for :func:`flashsr.stream.apply_policy`; a
-    learned model trained for another sensor than the stream's is refused at the first rotation
+    """``upsample(rotation) -> (rotation, DenseCloud)``, for :func:`flashsr.stream.apply_policy`: the dense cloud
+    with the driver fields ``ring`` and ``time`` (:mod:`flashsr.sources.driver_fields`). Each rotation goes onto
+    its sensor made denser, or with ``drop_beams`` (a full-resolution sensor thinned first) onto the sensor itself;
+    a learned model trained for another sensor than the stream's is refused at the first rotation
     (:func:`flashsr.infer.target_sensor`)."""
 
-    def __init__(self, upsampler: Any) -> None:
-        self.upsampler = upsampler
+    def __init__(self, upsampler: Any, drop_beams: int | None = None) -> None:
+        self.upsampler, self.drop_beams = upsampler, drop_beams
         self.targets: dict[Sensor, Sensor] = {}
 
-    def upsample(self, rotation: Rotation) -> tuple[Rotation, np.ndarray]:
-        from flashsr.infer import target_sensor
+    def upsample(self, rotation: Rotation) -> tuple[Rotation, DenseCloud]:
+        from flashsr.infer import kept_rows, target_sensor
 
         up = self.upsampler
         if rotation.sensor not in self.targets:
-            self.targets[rotation.sensor] = target_sensor(up, rotation.sensor)
-        return rotation, up.upsample(rotation.points[:, :4], sensor=self.targets[rotation.sensor])
+            self.targets[rotation.sensor] = target_sensor(up, rotation.sensor, self.drop_beams)
+        target = self.targets[rotation.sensor]
+        dense = up.upsample(rotation.points[:, :4], sensor=target, drop_beams=self.drop_beams)
+        measured = (np.ones(len(rotation.points), bool) if self.drop_beams is None
+                    else kept_rows(rotation.points, target, up.factor, up.offset))
+        return rotation, dense_fields(dense, int(measured.sum()), rotation.points[measured, 4].astype(np.int64),
+                                      rotation.time_s[measured], target, up.factor, up.offset,
+                                      high_res_input=self.drop_beams is not None)
 
 
 class _Rotations:
@@ -173,13 +190,16 @@ def _stopped_by(interrupt: KeyboardInterrupt) -> str:
     return f"stopped by {interrupt.name}" if isinstance(interrupt, Stopped) else "interrupted"
 
 
-def _receive(receiver: UdpReceiver, decode: Decoder, rotations: _Rotations, stats: LiveStats) -> None:
+def _receive(receiver: UdpReceiver, decode: Decoder, rotations: _Rotations, stats: LiveStats,
+             capture_times: dict[bytes, float] | None = None) -> None:
     last = [0.0]  # receipt time of the newest packet handed to the decoder
 
     def packets() -> Iterator[Packet]:
         for packet in receiver.packets():
             last[0] = packet.mono_s
             stats.packets += 1
+            if capture_times is not None:  # a replay: the packet's own time in the capture
+                packet = packet._replace(wall_s=capture_times.pop(packet.data, packet.wall_s))
             yield packet
 
     try:
@@ -195,7 +215,7 @@ def _receive(receiver: UdpReceiver, decode: Decoder, rotations: _Rotations, stat
 def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publisher, *,
         policy: Policy = "drop-oldest", frame_id: str | None = None,
         replay_packets: Iterable[tuple[float, bytes]] | None = None, realtime: bool = True,
-        on_frame: Callable[[FrameLog], None] | None = None) -> LiveStats:
+        drop_beams: int | None = None, on_frame: Callable[[FrameLog], None] | None = None) -> LiveStats:
     """Receive, up-sample and publish until the receiver ends (the end of a replay, :meth:`UdpReceiver.stop`)
     or Ctrl-C, or another ``KeyboardInterrupt`` (``interrupted`` in the result; the caller still closes
     ``publisher``). Errors of the decoder, the
@@ -206,21 +226,32 @@ def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publi
         decode: :func:`velodyne_decoder` or :func:`ouster_decoder` (any ``packets -> rotations``).
         upsampler: an :class:`~flashsr.infer.Upsampler` (``factor``, ``offset``, ``upsample``); each rotation is
             up-sampled to its sensor made denser (:meth:`flashsr.sensors.Sensor.high_res`). An empty scan is up-sampled first, as a warm-up.
-        publisher: where the clouds go; ``frame_id`` (default: the rotation's sensor name) is their frame.
+        publisher: where the clouds go; ``frame_id`` is their frame (default: the decoder's ``frame_id``, the ROS
+            driver's frame, else the rotation's sensor name).
         policy: ``"drop-oldest"`` or ``"block"`` (:mod:`flashsr.stream`).
         replay_packets: ``(capture time s, payload)`` to send to the receiver's port on 127.0.0.1 from a thread
-            (:func:`~flashsr.live.udp.replay`), ``realtime`` or as fast as the receiver reads.
+            (:func:`~flashsr.live.udp.replay`), ``realtime`` or as fast as the receiver reads. The packets then
+            carry their capture time, not their receipt time, so Velodyne rotations are stamped on the capture's
+            clock (Ouster rotations always carry the sensor's own timestamps).
+        drop_beams: the stream is a full-resolution sensor: keep rows ``offset::drop_beams`` of each rotation and
+            up-sample them back onto the sensor's own layout (a model trained for it at 1/``drop_beams``).
         on_frame: called with each published frame's :class:`FrameLog`.
     """
     upsampler.upsample(np.zeros((0, 4), np.float32))  # warm-up (an empty scan): the first rotation pays no set-up
     stats, rotations, stop = LiveStats(), _Rotations(), threading.Event()
-    threads = [threading.Thread(target=_receive, args=(receiver, decode, rotations, stats),
+    capture_times: dict[bytes, float] | None = None if replay_packets is None else {}
+    threads = [threading.Thread(target=_receive, args=(receiver, decode, rotations, stats, capture_times),
                                 name="flashsr-receive", daemon=True)]
     replay_error: list[Exception] = []
     if replay_packets is not None:
+        def recorded() -> Iterator[tuple[float, bytes]]:
+            for stamp, data in replay_packets:
+                capture_times[data] = stamp
+                yield stamp, data
+
         def send() -> None:
             try:
-                stats.packets_sent = replay(replay_packets, receiver.port, realtime=realtime,
+                stats.packets_sent = replay(recorded(), receiver.port, realtime=realtime,
                                             received_bytes=lambda: receiver.received_bytes, stop=stop)
             except Exception as e:  # noqa: BLE001 - raised in the calling thread once the stream has ended
                 replay_error.append(e)
@@ -228,7 +259,9 @@ def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publi
     for thread in threads:
         thread.start()
     try:
-        for result in apply_policy(rotations.frames(), rotations, _RotationUpsampler(upsampler), policy):
+        frames = _RotationUpsampler(upsampler, drop_beams)
+        frame_id = frame_id or getattr(decode, "frame_id", None)
+        for result in apply_policy(rotations.frames(), rotations, frames, policy):
             rotation, dense = result.points
             publisher.publish(dense, rotation.points, frame_id or rotation.sensor.name, rotation.stamp_s)
             latency = time.monotonic() - rotations.time(result.frame_id)
@@ -236,7 +269,7 @@ def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publi
             stats.dropped += result.dropped_before
             stats.latencies_s.append(latency)
             if on_frame is not None:
-                on_frame(FrameLog(result.frame_id, rotation.stamp_s, len(rotation.points), len(dense),
+                on_frame(FrameLog(result.frame_id, rotation.stamp_s, len(rotation.points), len(dense.points),
                                   result.dropped_before, result.compute_s, latency))
     except KeyboardInterrupt as e:  # Ctrl-C, or a stop signal under flashsr.errors.stop_signals
         stats.interrupt = e

@@ -2,8 +2,8 @@
 and/or into an MCAP file.
 
 Each cloud is one message: fields ``x, y, z, intensity`` float32 (16-byte stride; the up-sampled cloud adds
-``confidence``, 20-byte stride), ``frame_id`` the sensor's,
-``timestamp`` the rotation stamp, an identity pose. The MCAP file is written to a temporary file beside the
+``confidence`` float32, ``ring`` uint16 and ``time`` float32 s from the rotation's start, 28-byte stride), the
+caller's ``frame_id``, ``timestamp`` the rotation stamp, an identity pose. The MCAP file is written to a temporary file beside the
 output and renamed onto it by :meth:`Publisher.close`, so the output path only ever holds a complete file.
 
 A failed MCAP write (a full disk, a file-size limit) is raised by the :meth:`Publisher.publish` that hit it, as
@@ -27,14 +27,13 @@ from foxglove.channels import PointCloudChannel
 from foxglove.messages import (PackedElementField, PackedElementFieldNumericType, PointCloud, Pose, Quaternion,
                                Timestamp, Vector3)
 
-from flashsr.io import xyzi_fields
+from flashsr.io import point_records
+from flashsr.sources.driver_fields import DenseCloud
 
 DENSE_TOPIC = "/flashsr/points"
 SPARSE_TOPIC = "/flashsr/points_sparse"
 
-def _fields(names: tuple[str, ...]) -> list[PackedElementField]:
-    return [PackedElementField(name=name, offset=4 * i, type=PackedElementFieldNumericType.Float32)
-            for i, name in enumerate(names)]
+_TYPES = {"<f4": PackedElementFieldNumericType.Float32, "<u2": PackedElementFieldNumericType.Uint16}
 
 
 class PublishError(ValueError):
@@ -61,17 +60,21 @@ class _SinkErrors(logging.Handler):
         self.reasons.append(found.group(1) if found else text.split("McapError", 1)[1].strip("()"))
 
 
-def point_cloud(points: np.ndarray, frame_id: str, stamp_s: float, *, confidence: bool = False) -> PointCloud:
+def point_cloud(points: np.ndarray, frame_id: str, stamp_s: float, *, confidence: bool = False,
+                ring: np.ndarray | None = None, time_s: np.ndarray | None = None) -> PointCloud:
     """A ``foxglove.PointCloud`` of ``points`` ``(N, >=4)`` (x, y, z m, intensity; later columns ignored) stamped
     ``stamp_s`` (s since the epoch); with ``confidence`` (an up-sampled cloud) its last column as a fifth field
-    ``confidence``."""
-    names, data = xyzi_fields(points, confidence)
+    ``confidence``; ``ring`` (uint16) and ``time`` (float32 s from the rotation's start) fields where given
+    (:func:`flashsr.io.point_records`)."""
+    layout, records = point_records(points, confidence, ring, time_s)
     sec = int(np.floor(stamp_s))
     nsec = min(int(round((stamp_s - sec) * 1e9)), 999_999_999)
     return PointCloud(timestamp=Timestamp(sec, nsec), frame_id=frame_id,
                       pose=Pose(position=Vector3(x=0.0, y=0.0, z=0.0),
                                 orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
-                      point_stride=4 * len(names), fields=_fields(names), data=data.tobytes())
+                      point_stride=records.dtype.itemsize,
+                      fields=[PackedElementField(name=n, offset=o, type=_TYPES[f]) for n, f, o in layout],
+                      data=records.tobytes())
 
 
 class _Subscriptions:
@@ -134,10 +137,15 @@ class Publisher:
         with self._subscriptions.lock:
             return self._subscriptions.count[topic]
 
-    def publish(self, dense: np.ndarray, sparse: np.ndarray, frame_id: str, stamp_s: float) -> None:
-        """Log one rotation: ``dense`` ``(M, >=5)`` up-sampled points (the last column their confidence) and, when
-        enabled, ``sparse`` ``(N, >=4)`` points."""
-        self.dense.log(point_cloud(dense, frame_id, stamp_s, confidence=True))
+    def publish(self, dense: "np.ndarray | DenseCloud", sparse: np.ndarray, frame_id: str, stamp_s: float) -> None:
+        """Log one rotation: ``dense`` ``(M, >=5)`` up-sampled points (the last column their confidence), or a
+        :class:`~flashsr.sources.driver_fields.DenseCloud` (adds ``ring`` and ``time``) and, when enabled,
+        ``sparse`` ``(N, >=4)`` points."""
+        if isinstance(dense, DenseCloud):
+            self.dense.log(point_cloud(dense.points, frame_id, stamp_s, confidence=True, ring=dense.ring,
+                                       time_s=dense.time_s))
+        else:
+            self.dense.log(point_cloud(dense, frame_id, stamp_s, confidence=True))
         if self.sparse is not None:
             self.sparse.log(point_cloud(sparse, frame_id, stamp_s))
         if self._writer is not None and self._errors.reasons and not self._reported:

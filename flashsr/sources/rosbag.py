@@ -70,7 +70,7 @@ from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 from rosbags.rosbag2 import Writer as Ros2Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from flashsr.io import ScanFileError, same_path, xyzi_fields
+from flashsr.io import ScanFileError, point_records, same_path
 from flashsr.sources.driver_fields import DenseCloud, organise
 from flashsr.sensors import Sensor, get_sensor
 from flashsr.sources import bag_root, ros2_storage
@@ -348,23 +348,8 @@ def points_to_pointcloud2(store, points: np.ndarray, stamp_ns: int, frame_id: st
     them. ``height > 1``: organised, ``M = height * width`` points in row-major order, NaN where empty (not
     dense)."""
     types = store.types
-    names, pts = xyzi_fields(points, confidence)
-    layout = [(n, "<f4", 4 * i) for i, n in enumerate(names)]
-    end = 4 * len(names)
-    if ring is not None:
-        layout.append(("ring", "<u2", end))
-        end += 4  # 2 bytes of padding keep the next field aligned
-    if time_s is not None:
-        layout.append(("time", "<f4", end))
-        end += 4
-    record = np.zeros(len(pts), np.dtype({"names": [n for n, _, _ in layout], "formats": [f for _, f, _ in layout],
-                                          "offsets": [o for _, _, o in layout], "itemsize": end}))
-    for i, n in enumerate(names):
-        record[n] = pts[:, i]
-    if ring is not None:
-        record["ring"] = ring
-    if time_s is not None:
-        record["time"] = time_s
+    layout, record = point_records(points, confidence, ring, time_s)
+    end = record.dtype.itemsize
     field = types["sensor_msgs/msg/PointField"]
     datatype = {"<f4": 7, "<u2": 4}
     fields = [field(name=n, offset=o, datatype=datatype[f], count=1) for n, f, o in layout]
@@ -372,9 +357,10 @@ def points_to_pointcloud2(store, points: np.ndarray, stamp_ns: int, frame_id: st
     header_type = types["std_msgs/msg/Header"]
     extra = {"seq": seq} if "seq" in header_type.__dataclass_fields__ else {}
     header = header_type(stamp=stamp, frame_id=frame_id, **extra)
-    if len(pts) % height:
-        raise ValueError(f"an organised cloud of height {height} needs a multiple of {height} points, got {len(pts)}")
-    width = len(pts) // height
+    if len(record) % height:
+        raise ValueError(f"an organised cloud of height {height} needs a multiple of {height} points, got "
+                         f"{len(record)}")
+    width = len(record) // height
     return types[POINTCLOUD2](header=header, height=height, width=width, fields=fields, is_bigendian=False,
                               point_step=end, row_step=end * width, data=record.view(np.uint8).reshape(-1),
                               is_dense=height == 1)
