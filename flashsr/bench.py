@@ -230,7 +230,7 @@ def model_recipe(spec: str) -> tuple[str, dict[str, Any]]:
     """``(registered name, kwargs)`` of a registry name, a shipped model's name (its residual base and all) or a
     flashsr ``.safetensors`` checkpoint: latency depends on the architecture, not on the weights."""
     from flashsr.models.pretrained import shipped_models, weights_path
-    from flashsr.train.checkpoint import read_meta
+    from flashsr.models.factory import read_meta
 
     path = Path(spec) if Path(spec).suffix == ".safetensors" else weights_path(spec) if spec in shipped_models() \
         else None

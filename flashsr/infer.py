@@ -50,10 +50,10 @@ from torch import nn
 from flashsr.confidence import BEYOND, DEFAULT_TABLE, ConfidenceTable, bracket_kind, departs_from
 from flashsr.errors import UsageError
 from flashsr.io import ScanFileError
-from flashsr.models import create_model, is_learned, list_models
+from flashsr.models import create_model, is_learned, list_models, load_model, read_meta
 from flashsr.models.interpolate import BASELINES
 from flashsr.models.mc_dropout import mc_filter, mc_predict
-from flashsr.models.pretrained import shipped_for, shipped_models, weights_path
+from flashsr.models.pretrained import shipped_models, weights_path
 from flashsr.projection import (check_encoding, check_sensor_fit, clip_range, from_network, point_rows, project,
                                 to_network, unproject)
 from flashsr.sensors import DEFAULT_SENSOR, Sensor, get_sensor, sensor_from_dict
@@ -130,6 +130,19 @@ def check_trained_sensor(trained: Sensor, given: Sensor, model: str) -> None:
                              f"{a.min():+.1f}..{a.max():+.1f} deg), not {given.name} ({given.beams} beams, "
                              f"{b.min():+.1f}..{b.max():+.1f} deg); up-sample scans of its own sensor, or train a "
                              f"model for {given.name}")
+
+
+def shipped_for(sensor: Sensor) -> list[str]:
+    """Shipped models trained for ``sensor``'s geometry (same beam count and vertical field of view within
+    :data:`FOV_TOLERANCE_DEG`): what to suggest when a model does not fit a scan."""
+    fits = []
+    for name in shipped_models():
+        try:
+            check_trained_sensor(sensor_from_dict(read_meta(weights_path(name))["sensor"]), sensor, name)
+        except ValueError:
+            continue
+        fits.append(name)
+    return fits
 
 
 def target_sensor(upsampler: "Upsampler", source: Sensor, drop_beams: int | None = None,
@@ -326,8 +339,6 @@ class Upsampler:
         """
         path = Path(path)
         if path.suffix == ".safetensors":
-            from flashsr.train.checkpoint import load_model
-
             if overrides:
                 raise TypeError(f"model overrides {sorted(overrides)} only apply to official .pth checkpoints")
             try:

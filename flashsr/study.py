@@ -100,7 +100,7 @@ def read_study(path: "str | Path", extra_overrides: list[str] = ()) -> Study:
 
 def final_val_mae(run_dir: Path) -> float | None:
     """The validation MAE (metres) a finished run recorded after its last epoch (``last.safetensors``)."""
-    from flashsr.train.checkpoint import read_meta
+    from flashsr.models.factory import read_meta
 
     return read_meta(run_dir / "last.safetensors").get("val_mae")
 

@@ -7,7 +7,7 @@ import pytest
 from flashsr.cli import main
 from flashsr.demo import BASELINES
 from flashsr.models.pretrained import default_model, shipped_models, weights_path
-from flashsr.train.checkpoint import read_meta
+from flashsr.models.factory import read_meta
 
 
 @pytest.mark.parametrize("name", sorted(shipped_models()))

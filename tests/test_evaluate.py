@@ -13,7 +13,7 @@ from flashsr.cli import main
 from flashsr.evaluate import table_markdown
 from flashsr.models import create_model
 from flashsr.sensors import get_sensor
-from flashsr.train.checkpoint import save_weights
+from flashsr.models.factory import save_weights
 
 SCANS = ["kitti_raw_seqA_0000000000.bin", "kitti_raw_seqA_0000000003.bin"]
 
@@ -117,7 +117,7 @@ def test_surface_section_for_every_model(compared, two_scans):
 @pytest.mark.real
 @pytest.mark.slow
 def test_checkpoint_branch_matches_registry(compared, two_scans, tmp_path):
-    from flashsr.train.checkpoint import save_weights
+    from flashsr.models.factory import save_weights
 
     ckpt = tmp_path / "bicubic.safetensors"
     save_weights(ckpt, create_model("bicubic"), {"model": "bicubic", "sensor": get_sensor().to_dict(), "factor": 4})

@@ -9,7 +9,7 @@ import pytest
 from flashsr.cli import main
 from flashsr.sensors import get_sensor, sensor_from_dict
 from flashsr.models import create_model
-from flashsr.train.checkpoint import save_weights
+from flashsr.models.factory import save_weights
 from flashsr.viz import Panel, comparison_figure
 
 pytest.importorskip("matplotlib")

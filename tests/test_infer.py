@@ -126,7 +126,7 @@ def test_from_checkpoint_official_pth(tmp_path):
 
 
 def test_from_checkpoint_safetensors(tmp_path):
-    checkpoint = pytest.importorskip("flashsr.train.checkpoint")
+    from flashsr.models import factory as checkpoint
     model = Upsampler.from_name("tulip_tiny", random_weights=True).model
     meta = {"model": "tulip_tiny", "model_kwargs": {}, "sensor": get_sensor("vlp16").to_dict(), "factor": 4,
             "range_window": [2.0, 80.0]}
@@ -144,7 +144,7 @@ def test_from_checkpoint_safetensors_without_a_sensor_names_the_file_and_key(tmp
     the file and the key, not a bare KeyError."""
     from flashsr.infer import CheckpointError
 
-    checkpoint = pytest.importorskip("flashsr.train.checkpoint")
+    from flashsr.models import factory as checkpoint
     meta = {"model": "tulip_tiny", "model_kwargs": {}, "factor": 4}
     if sensor is not None:
         meta["sensor"] = sensor

@@ -11,7 +11,7 @@ from flashsr.infer import Upsampler
 from flashsr.io import read_scan
 from flashsr.models import create_model
 from flashsr.sensors import get_sensor
-from flashsr.train.checkpoint import save_weights
+from flashsr.models.factory import save_weights
 
 DRIVE = "2011_09_26/2011_09_26_drive_0001_sync/velodyne_points/data"
 

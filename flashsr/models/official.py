@@ -18,7 +18,7 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
-from flashsr.models.registry import create_model
+from flashsr.models.factory import create_model
 
 # (official, ours) name templates; "{}" stands for a layer index. A template starting with "." matches anywhere
 # (after a dot), otherwise at the start of the key. Rules are applied in order, each at most once.

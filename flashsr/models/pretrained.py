@@ -12,10 +12,7 @@ from __future__ import annotations
 import json
 from functools import lru_cache
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
-
-if TYPE_CHECKING:
-    from flashsr.sensors import Sensor
+from typing import Any
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 CATALOGUE = WEIGHTS_DIR / "pretrained.json"
@@ -45,20 +42,3 @@ def weights_path(name: str) -> Path:
     if name not in models:
         raise KeyError(f"no shipped weights for {name!r}; shipped: {', '.join(sorted(models))}")
     return WEIGHTS_DIR / models[name]["file"]
-
-
-def shipped_for(sensor: "Sensor") -> list[str]:
-    """Shipped models trained for ``sensor``'s geometry (same beam count and vertical field of view within
-    :data:`flashsr.infer.FOV_TOLERANCE_DEG`): what to suggest when a model does not fit a scan."""
-    from flashsr.infer import check_trained_sensor
-    from flashsr.sensors import sensor_from_dict
-    from flashsr.train.checkpoint import read_meta
-
-    fits = []
-    for name in shipped_models():
-        try:
-            check_trained_sensor(sensor_from_dict(read_meta(weights_path(name))["sensor"]), sensor, name)
-        except ValueError:
-            continue
-        fits.append(name)
-    return fits

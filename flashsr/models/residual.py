@@ -40,6 +40,7 @@ import torch
 from torch import Tensor, nn
 
 from flashsr.models.interpolate import BASELINES, VerticalInterpolation
+from flashsr.models.registry import build_model, is_learned
 from flashsr.projection import from_network, to_network
 
 INITS = ("zero", "default")
@@ -157,11 +158,9 @@ class Residual(nn.Module):
 def wrap_residual(net: nn.Module, residual: str, *, init: str = "zero", gate: float | None = None,
                   clamp: "bool | str" = False, encoding: str = "log") -> Residual:
     """``net`` with the registered interpolation ``residual`` (e.g. ``"bilinear_skip"``) as its base."""
-    from flashsr.models.registry import create_model, is_learned
-
     if not is_learned(net):
         raise ValueError("residual= applies to learned models only")
     if residual not in BASELINES:
         raise ValueError(f"residual={residual!r} is not an interpolation baseline ({', '.join(BASELINES)})")
     upscale = getattr(net, "upscale", None) or net.config.upscale
-    return Residual(net, create_model(residual, encoding=encoding, upscale=int(upscale)), init, gate, clamp)
+    return Residual(net, build_model(residual, encoding=encoding, upscale=int(upscale)), init, gate, clamp)

@@ -37,7 +37,7 @@ from flashsr.data.split import plan_split
 from flashsr.errors import UsageError, WorkError
 from flashsr.io import write_text_atomic
 from flashsr.metrics import UndefinedMetricWarning, aggregate, evaluate_frame
-from flashsr.models.registry import create_model
+from flashsr.models import create_model, factory
 from flashsr.projection import from_network
 from flashsr.sensors import Sensor, get_sensor
 from flashsr.train import checkpoint as ckpt
@@ -285,12 +285,12 @@ class MetricsLog:
 def save_epoch(out: Path, model: nn.Module, meta: dict[str, Any], state: dict[str, Any], improved: bool,
                keep_last_n: int) -> None:
     """Write ``last`` (weights + training state), ``best`` when ``improved``, and the pruned per-epoch weights."""
-    ckpt.save_weights(out / f"last{ckpt.WEIGHTS}", model, meta)
+    factory.save_weights(out / f"last{ckpt.WEIGHTS}", model, meta)
     ckpt.save_state(out / f"last{ckpt.STATE}", state)
     if improved:
-        ckpt.save_weights(out / f"best{ckpt.WEIGHTS}", model, meta)
+        factory.save_weights(out / f"best{ckpt.WEIGHTS}", model, meta)
     if keep_last_n:
-        ckpt.save_weights(out / f"epoch_{meta['epoch']:04d}{ckpt.WEIGHTS}", model, meta)
+        factory.save_weights(out / f"epoch_{meta['epoch']:04d}{ckpt.WEIGHTS}", model, meta)
         ckpt.prune_epochs(out, keep_last_n)
 
 
@@ -366,7 +366,7 @@ def _train(cfg: Config, resume: bool, info: DistInfo) -> dict[str, Any]:
     start_epoch, step, best, elapsed, last_val = 0, 0, math.inf, 0.0, {}
     torch.manual_seed(t.seed + info.rank)
     if resume:
-        raw.load_state_dict(ckpt.strip_prefixes(load_file(str(out / f"last{ckpt.WEIGHTS}"))))
+        raw.load_state_dict(factory.strip_prefixes(load_file(str(out / f"last{ckpt.WEIGHTS}"))))
         state = ckpt.load_state(out / f"last{ckpt.STATE}")
         opt.load_state_dict(state["optimizer"])
         scaler.load_state_dict(state["scaler"])

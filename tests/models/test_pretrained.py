@@ -11,7 +11,7 @@ from flashsr.infer import CheckpointError, Upsampler
 from flashsr.models import create_model
 from flashsr.models.pretrained import CATALOGUE, default_model, shipped_models, weights_path
 from flashsr.models.residual import Residual
-from flashsr.train.checkpoint import read_meta
+from flashsr.models.factory import read_meta
 from flashsr.train.config import ConfigError, load_config, packaged_configs, resolve_config
 
 

@@ -10,7 +10,7 @@ from flashsr.models import create_model
 from flashsr.models.mc_dropout import mc_predict
 from flashsr.models.residual import Residual
 from flashsr.projection import to_network
-from flashsr.train.checkpoint import load_model, save_weights
+from flashsr.models.factory import load_model, save_weights
 
 FAMILIES = ["tulip_tiny", "flash_tiny", "flash_fa_only", "lidarsr_tiny", "swinir_range_tiny", "tulip_small",
             "flash_small"]

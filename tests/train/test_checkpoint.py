@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 import flashsr
-from flashsr.models import create_model
+from flashsr.models import create_model, factory
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.sensors import get_sensor
 from flashsr.train import checkpoint as ckpt
@@ -31,8 +31,8 @@ def test_load_model_rebuilds_from_metadata(tmp_path, wrap):
         for p in model.parameters():
             p.add_(torch.randn_like(p))
     saved = Wrapper(wrap, Wrapper("_orig_mod", model)) if wrap else model
-    ckpt.save_weights(tmp_path / "w.safetensors", saved, META)
-    loaded, meta = ckpt.load_model(tmp_path / "w.safetensors")
+    factory.save_weights(tmp_path / "w.safetensors", saved, META)
+    loaded, meta = factory.load_model(tmp_path / "w.safetensors")
     assert meta == META and not loaded.training
     assert {m.p for m in dropout_layers(loaded)} == {0.1}  # the kwargs came back from the metadata
     x = torch.rand(1, 1, 16, 64)
@@ -45,9 +45,9 @@ def test_load_model_refuses_foreign_files(tmp_path):
     from safetensors.torch import save_file
     save_file({"w": torch.zeros(2)}, str(tmp_path / "plain.safetensors"))
     with pytest.raises(ValueError, match="not a flashsr checkpoint"):
-        ckpt.load_model(tmp_path / "plain.safetensors")
+        factory.load_model(tmp_path / "plain.safetensors")
     with pytest.raises(FileNotFoundError):
-        ckpt.load_model(tmp_path / "missing.safetensors")
+        factory.load_model(tmp_path / "missing.safetensors")
 
 
 def test_state_is_weights_only_and_restores_rng(tmp_path):
@@ -79,4 +79,4 @@ def test_prune_epochs_keeps_the_newest(tmp_path):
 
 def test_strip_prefixes():
     t = torch.zeros(1)
-    assert list(ckpt.strip_prefixes({"module._orig_mod.a.b": t, "c": t, "x.module.d": t})) == ["a.b", "c", "x.module.d"]
+    assert list(factory.strip_prefixes({"module._orig_mod.a.b": t, "c": t, "x.module.d": t})) == ["a.b", "c", "x.module.d"]

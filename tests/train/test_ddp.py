@@ -8,7 +8,7 @@ import sys
 import pytest
 import yaml
 
-from flashsr.train.checkpoint import load_model
+from flashsr.models.factory import load_model
 from flashsr.train.distributed import state_hash
 
 from conftest import tiny_config

@@ -14,7 +14,7 @@ from torch import nn
 from flashsr.cli import main
 from flashsr.sensors import get_sensor
 from flashsr.train import loop
-from flashsr.train.checkpoint import load_model, read_meta
+from flashsr.models.factory import load_model, read_meta
 from flashsr.train.config import config_from_dict, config_to_dict, load_config
 from flashsr.train.loop import RunRefused, TrainingError, loss_fn, param_groups, train
 from flashsr.train.schedule import learning_rate

@@ -12,7 +12,8 @@ import torch
 import yaml
 from safetensors.torch import load_file
 
-from flashsr.train.checkpoint import load_state, read_meta
+from flashsr.models.factory import read_meta
+from flashsr.train.checkpoint import load_state
 
 from conftest import tiny_config
 

@@ -9,7 +9,7 @@ import yaml
 
 from flashsr.cli import main
 from flashsr.study import read_study
-from flashsr.train.checkpoint import read_meta
+from flashsr.models.factory import read_meta
 from flashsr.train.config import load_config
 
 from conftest import tiny_config
