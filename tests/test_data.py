@@ -49,6 +49,43 @@ def test_layouts(kitti_tree):
     assert groups == {"2011_09_26_drive_0001_sync", "2011_09_26_drive_0002_sync", "seq00", "seq01"}
 
 
+@pytest.fixture
+def linked_tree(kitti_tree, tmp_path):
+    """``kitti_tree`` assembled from several disks: ``odo/sequences/00`` is a link to a folder outside the tree,
+    one frame of drive 0002 a link to a file outside it, and a link back to an ancestor makes a loop."""
+    seq00 = kitti_tree / "odo" / "sequences" / "00"
+    disk = tmp_path / "disk2" / "seq00"
+    disk.parent.mkdir()
+    seq00.rename(disk)
+    seq00.symlink_to(disk, target_is_directory=True)
+    frame = kitti_tree / "raw" / "2011_09_26" / "2011_09_26_drive_0002_sync" / "velodyne_points" / "data" / \
+        "0000000001.bin"
+    frame.rename(tmp_path / "disk2" / "frame.bin")
+    frame.symlink_to(tmp_path / "disk2" / "frame.bin")
+    (disk / "velodyne" / "loop").symlink_to(kitti_tree / "odo", target_is_directory=True)
+    return kitti_tree
+
+
+def test_symlinked_folders_and_files_are_followed_once(linked_tree):
+    """A linked sequence folder and a linked frame are found under their paths in the tree (so they keep their
+    group); a loop is walked once (its target is a folder already walked), not forever."""
+    scans = find_scans(linked_tree)
+    assert len(scans) == 12 and scans == sorted(scans) and len(set(scans)) == 12
+    assert all(s.is_relative_to(linked_tree) for s in scans)
+    assert {group_of(s) for s in scans} == {"2011_09_26_drive_0001_sync", "2011_09_26_drive_0002_sync", "seq00",
+                                            "seq01"}
+    assert sum(group_of(s) == "seq00" for s in scans) == 3
+
+
+def test_prepare_and_split_follow_symlinks(linked_tree, tmp_path):
+    rep = prepare(linked_tree, tmp_path / "prepared", S, progress=False)
+    assert len(rep.written) == 12 and not rep.failed
+    assert len(list((tmp_path / "prepared" / "seq00").glob("*.npy"))) == 3
+    split_dataset(linked_tree, tmp_path / "split", fractions=(0.5, 0.25, 0.25))
+    lists = {k: read_split(tmp_path / "split" / f"{k}.txt") for k in ("train", "val", "test")}
+    assert sum(len(v) for v in lists.values()) == 12 and all(p.is_file() for v in lists.values() for p in v)
+
+
 def test_dataset_pairs_are_rows_of_the_target(kitti_tree):
     ds = RangePairDataset(find_scans(kitti_tree)[:2], S)
     low, high = ds[0]

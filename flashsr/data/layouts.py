@@ -14,7 +14,6 @@ from pathlib import Path
 from flashsr.io import is_scan_file
 
 
-
 def real_data_root() -> Path:
     """The folder of the real scans (``kitti-hdl64/``, ``ouster-os1-64/``, ...): ``$FLASHSR_REAL_DATA``, else
     ``shared/data/real`` beside the repository (the project's checkout layout). The one setting that tests,
@@ -23,14 +22,30 @@ def real_data_root() -> Path:
 
 
 def find_scans(root: "str | Path") -> list[Path]:
-    """All scan files under ``root`` (or ``[root]`` for a file), sorted; hidden files and folders skipped."""
+    """All scan files under ``root`` (or ``[root]`` for a file), sorted; hidden files and folders skipped.
+
+    Linked folders and files are followed (a dataset assembled from several disks) and named by their path under
+    ``root``, so a linked ``sequences/00`` keeps its group. Each real folder is walked once: a second path to a
+    folder already walked (a link back to an ancestor, i.e. a loop, or two links to one folder) adds nothing,
+    so no frame is found twice. A dangling link with a scan file's name is returned, so that reading it names
+    the missing file instead of dropping the frame without a word.
+    """
     root = Path(root)
     if root.is_file():
         return [root]
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: no such file or directory")
-    found = [p for p in root.rglob("*")
-             if p.is_file() and is_scan_file(p) and not any(part.startswith(".") for part in p.relative_to(root).parts)]
+    walked: set[tuple[int, int]] = set()
+    found: list[Path] = []
+    for folder, dirs, files in os.walk(root, followlinks=True):
+        st = os.stat(folder)
+        if (st.st_dev, st.st_ino) in walked:
+            dirs.clear()
+            continue
+        walked.add((st.st_dev, st.st_ino))
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        found += [Path(folder, f) for f in files if not f.startswith(".") and is_scan_file(f)
+                  and (os.path.isfile(Path(folder, f)) or not os.path.exists(Path(folder, f)))]
     return sorted(found)
 
 
