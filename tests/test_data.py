@@ -86,6 +86,16 @@ def test_prepare_and_split_follow_symlinks(linked_tree, tmp_path):
     assert sum(len(v) for v in lists.values()) == 12 and all(p.is_file() for v in lists.values() for p in v)
 
 
+def test_dangling_link_is_named_not_dropped(kitti_tree, tmp_path):
+    """A link to a frame on a disk that is not mounted is found, and prepare reports it as failed."""
+    dangling = kitti_tree / "odo" / "sequences" / "01" / "velodyne" / "000003.bin"
+    dangling.symlink_to(tmp_path / "unmounted" / "000003.bin")
+    (kitti_tree / "odo" / "notes.txt").symlink_to(tmp_path / "unmounted" / "notes.txt")
+    assert dangling in find_scans(kitti_tree) and len(find_scans(kitti_tree)) == 13
+    rep = prepare(kitti_tree, tmp_path / "prepared", S, progress=False)
+    assert len(rep.written) == 12 and list(rep.failed) == [str(dangling)] and "no such file" in rep.failed[str(dangling)]
+
+
 def test_dataset_pairs_are_rows_of_the_target(kitti_tree):
     ds = RangePairDataset(find_scans(kitti_tree)[:2], S)
     low, high = ds[0]
