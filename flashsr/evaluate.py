@@ -49,7 +49,8 @@ from flashsr.models import is_learned
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.models.interpolate import BASELINES
 from flashsr.parallel import lookahead, prefetch, worker_pool
-from flashsr.metrics import DEFAULT_BINS, PROTOCOLS, RANGE_WINDOW, aggregate, check_bins, evaluate_frame, metric_name
+from flashsr.metrics import (DEFAULT_BINS, PROTOCOLS, RANGE_WINDOW, aggregate, check_bins, evaluate_frame, metric_name,
+                             undefined_counted)
 from flashsr.projection import downsample
 from flashsr.sensors import Sensor
 from flashsr.sources import Capture, is_capture, rotation_image, rotation_name
@@ -273,6 +274,13 @@ def _load(frame: Frame) -> np.ndarray:
     return frame[1]()
 
 
+def _frame_metrics(*args, **kwargs) -> dict[str, float]:
+    """:func:`evaluate_frame` whose undefined values are NaN without a warning: :func:`run` counts them
+    (``n_undefined``) and reports them in ``summary.json`` and ``table.md``."""
+    with undefined_counted():
+        return evaluate_frame(*args, **kwargs)
+
+
 def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sensor, protocols: tuple[str, ...],
           *, device: str, mc_samples: int, voxel_size: float, bins: dict[str, tuple[float, float]],
           surface: dict[str, SurfaceStats] | None = None, failed: dict[str, str] | None = None,
@@ -312,7 +320,7 @@ def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sen
                 pred = preds[name][k]
                 for protocol in protocols:
                     queued.append((name, protocol, frame, pool.submit(
-                        evaluate_frame, pred, gt, sensor, protocol, up.factor, voxel_size=voxel_size, bins=bins)))
+                        _frame_metrics, pred, gt, sensor, protocol, up.factor, voxel_size=voxel_size, bins=bins)))
                 if surface is not None:
                     rows = (up.factor, up.offset)
                     if rows not in classes:
@@ -344,6 +352,24 @@ def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sen
     return scores
 
 
+def _models_and_frames(args: argparse.Namespace, models: list[str]
+                       ) -> tuple[dict[str, Upsampler], Sensor, Iterable[Frame], int | None]:
+    """The models, their sensor, the frames of ``--data`` and their number (None for a capture: its rotations
+    are counted as they are decoded); :class:`UsageError` for data without scans."""
+    if is_capture(args.data):  # the capture says its sensor; --sensor only names a Velodyne model it does not say
+        capture = load_capture(args.data, sensor=args.sensor)
+        upsamplers, sensor = load_upsamplers(models, args.device, capture.sensor, args.edge_filter)
+        return upsamplers, sensor, capture_frames(capture, sensor, args.limit), None
+    check_input(args.data, folder=True)
+    files = find_scans(args.data)[: args.limit]
+    if not files:
+        raise UsageError(f"--data {args.data}: no scan files found")
+    sensor = load_sensor(args.sensor) if args.sensor else None
+    upsamplers, sensor = load_upsamplers(models, args.device, sensor, args.edge_filter)
+    frames = scan_frames(files, args.data if args.data.is_dir() else args.data.parent, sensor, args.columns)
+    return upsamplers, sensor, frames, len(frames)
+
+
 def run(args: argparse.Namespace) -> int:
     compare = list(BASELINES[:1]) if args.compare is None and args.model else args.compare or []
     models = list(dict.fromkeys(([args.model] if args.model else []) + compare))
@@ -363,19 +389,7 @@ def run(args: argparse.Namespace) -> int:
         check_bins(bins)
     except ValueError as e:
         raise UsageError(f"--bins: {first_line(e)}") from None
-    if is_capture(args.data):  # the capture says its sensor; --sensor only names a Velodyne model it does not say
-        capture = load_capture(args.data, sensor=args.sensor)
-        upsamplers, sensor = load_upsamplers(models, args.device, capture.sensor, args.edge_filter)
-        frames, total = capture_frames(capture, sensor, args.limit), None
-    else:
-        check_input(args.data, folder=True)
-        files = find_scans(args.data)[: args.limit]
-        if not files:
-            raise UsageError(f"--data {args.data}: no scan files found")
-        sensor = load_sensor(args.sensor) if args.sensor else None
-        upsamplers, sensor = load_upsamplers(models, args.device, sensor, args.edge_filter)
-        frames = scan_frames(files, args.data if args.data.is_dir() else args.data.parent, sensor, args.columns)
-        total = len(frames)
+    upsamplers, sensor, frames, total = _models_and_frames(args, models)
     if args.mc_samples and not dropout_layers(upsamplers[models[0]].model):
         raise UsageError(f"--mc-samples {args.mc_samples}: {models[0]} has no dropout layer (MC dropout needs one; "
                          "see docs/models.md, 'MC dropout')")
@@ -385,6 +399,8 @@ def run(args: argparse.Namespace) -> int:
     scores = score(upsamplers, frames, sensor, protocols, device=args.device, mc_samples=args.mc_samples,
                    voxel_size=args.voxel_size, bins=bins, surface=surface, failed=failed, total=total,
                    batch=batch, workers=args.workers)
+    with undefined_counted():  # a class without pixels is n/a in table.md
+        surface_results = {m: surface[m].result() for m in models}
     n_frames = len({f for _, _, f, _ in scores}) + len(failed)
     if len(failed) == n_frames:
         raise WorkError(f"none of the {n_frames} scan(s) could be scored (listed above); nothing written")
@@ -398,7 +414,7 @@ def run(args: argparse.Namespace) -> int:
         "results": {m: {p: aggregate(s for m2, p2, _, s in scores if (m2, p2) == (m, p)) for p in protocols}
                     for m in models},
         "surface_thresholds": SURFACE_THRESHOLDS,
-        "surface": {m: surface[m].result() for m in models},
+        "surface": surface_results,
     }
     table = table_markdown(summary)
     args.out.mkdir(parents=True, exist_ok=True)

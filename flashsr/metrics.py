@@ -42,11 +42,13 @@ prediction, MAE over no pixels, any metric of two empty sets) is NaN and raises 
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 import math
 import operator
 import warnings
-from typing import Iterable, Mapping, TypeVar
+from typing import Iterable, Iterator, Mapping, TypeVar
 
 import numpy as np
 import torch
@@ -77,9 +79,27 @@ class UndefinedMetricWarning(RuntimeWarning):
     """A metric had nothing to average (empty cloud, no pixels) and is NaN."""
 
 
-def _undefined(what: str) -> float:
-    warnings.warn(f"{what}: undefined, reported as NaN", UndefinedMetricWarning, stacklevel=3)
+_WARN_UNDEFINED: contextvars.ContextVar[bool] = contextvars.ContextVar("flashsr_warn_undefined", default=True)
+
+
+def undefined_metric(what: str) -> float:
+    """NaN for a metric with nothing to average, announced by an :class:`UndefinedMetricWarning` (pointing at the
+    caller's caller) unless inside :func:`undefined_counted`."""
+    if _WARN_UNDEFINED.get():
+        warnings.warn(f"{what}: undefined, reported as NaN", UndefinedMetricWarning, stacklevel=3)
     return math.nan
+
+
+@contextlib.contextmanager
+def undefined_counted() -> Iterator[None]:
+    """Within the block, in this thread only, undefined metrics are NaN without a warning: for a caller that
+    counts the NaNs and reports them itself (``flashsr evaluate``: ``n_undefined`` of :func:`aggregate` in
+    ``summary.json`` and a line of ``table.md``), so no second report reaches stderr."""
+    token = _WARN_UNDEFINED.set(False)
+    try:
+        yield
+    finally:
+        _WARN_UNDEFINED.reset(token)
 
 
 def _is_torch(a: Array) -> bool:
@@ -114,7 +134,7 @@ def mae(pred: Array, gt: Array, mask: Array | None = None) -> float:
     if mask is not None:
         err = err[mask]
     if math.prod(err.shape) == 0:
-        return _undefined("MAE over no pixels")
+        return undefined_metric("MAE over no pixels")
     return _mean64(err)
 
 
@@ -196,7 +216,7 @@ def chamfer_by_subset(pred: Array, gt: Array, subsets: Subsets, same: Array | No
     distance is 0 without a search. NaN (with a warning) where either subset is empty.
     """
     if len(pred) == 0 or len(gt) == 0:
-        return {name: _undefined("Chamfer distance with an empty cloud") for name in subsets}
+        return {name: undefined_metric("Chamfer distance with an empty cloud") for name in subsets}
     in_gt, in_pred = NearestNeighbours(gt), NearestNeighbours(pred)
     needed_p, needed_g = (functools.reduce(operator.or_, masks) for masks in zip(*subsets.values()))
     pred_to_gt = _nearest_where_needed(in_gt, pred, needed_p, same)
@@ -204,7 +224,7 @@ def chamfer_by_subset(pred: Array, gt: Array, subsets: Subsets, same: Array | No
     out = {}
     for name, (mp, mg) in subsets.items():
         if not (mp.any() and mg.any()):
-            out[name] = _undefined("Chamfer distance with an empty cloud")
+            out[name] = undefined_metric("Chamfer distance with an empty cloud")
             continue
         to_gt = _restricted_sq_dist(pred_to_gt, mp, mg, pred, in_gt)
         to_pred = _restricted_sq_dist(gt_to_pred, mg, mp, gt, in_pred)
@@ -247,7 +267,7 @@ def _unique_inverse(keys: Array) -> tuple[Array, Array]:
 
 def _scores(tp: int, n_pred: int, n_gt: int) -> dict[str, float]:
     def ratio(num: float, den: int, what: str) -> float:
-        return num / den if den else _undefined(what)
+        return num / den if den else undefined_metric(what)
 
     return {"iou": ratio(tp, n_pred + n_gt - tp, "voxel IoU of two empty clouds"),
             "precision": ratio(tp, n_pred, "voxel precision of an empty prediction"),

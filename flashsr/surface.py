@@ -36,13 +36,12 @@ bin), and the median is interpolated within its bin: off by at most 0.1 % of the
 from __future__ import annotations
 
 import math
-import warnings
 from typing import Mapping
 
 import numpy as np
 import torch
 
-from flashsr.metrics import RANGE_WINDOW, UndefinedMetricWarning
+from flashsr.metrics import RANGE_WINDOW, undefined_metric
 from flashsr.projection import clip_range
 
 #: Relative jump ``|r_a - r_b| / min(r_a, r_b)`` below which a pixel is ``smooth``.
@@ -121,11 +120,6 @@ def surface_classes(gt_range_m, factor: int, offset: int = 0) -> np.ndarray:
     return out
 
 
-def _undefined(what: str) -> float:
-    warnings.warn(f"{what}: undefined, reported as NaN", UndefinedMetricWarning, stacklevel=3)
-    return math.nan
-
-
 def _histogram(values: np.ndarray) -> np.ndarray:
     idx = np.searchsorted(_EDGES, values, side="right") - 1
     return np.bincount(np.clip(idx, 0, len(_EDGES) - 2), minlength=len(_EDGES) - 1).astype(np.int64)
@@ -194,9 +188,9 @@ class SurfaceStats:
         out = {}
         for c, name in enumerate(CLASSES):
             n = int(self.n[c])
-            row = {"n": n, "fraction": n / total if total else _undefined("surface fraction of no pixels")}
+            row = {"n": n, "fraction": n / total if total else undefined_metric("surface fraction of no pixels")}
             if n == 0:
-                nan = _undefined(f"surface class {name!r} error over no pixels")
+                nan = undefined_metric(f"surface class {name!r} error over no pixels")
                 row |= {"median_abs_m": nan, "mean_abs_m": nan, "within_1pct": nan, "median_exact": True}
             else:
                 exact = self._hist[c] is None

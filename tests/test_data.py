@@ -93,7 +93,8 @@ def test_dangling_link_is_named_not_dropped(kitti_tree, tmp_path):
     (kitti_tree / "odo" / "notes.txt").symlink_to(tmp_path / "unmounted" / "notes.txt")
     assert dangling in find_scans(kitti_tree) and len(find_scans(kitti_tree)) == 13
     rep = prepare(kitti_tree, tmp_path / "prepared", S, progress=False)
-    assert len(rep.written) == 12 and list(rep.failed) == [str(dangling)] and "no such file" in rep.failed[str(dangling)]
+    assert len(rep.written) == 12 and list(rep.failed) == [str(dangling)]
+    assert "no such file" in rep.failed[str(dangling)]
 
 
 def test_dataset_pairs_are_rows_of_the_target(kitti_tree):

@@ -3,7 +3,10 @@ and clear errors."""
 import csv
 import json
 import math
+import os
 import shutil
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -238,3 +241,37 @@ def test_batched_scores_equal_one_frame_at_a_time(real_data):
         assert one.keys() == two.keys()
         for k in one:
             assert one[k] == pytest.approx(two[k], rel=1e-5, abs=1e-6, nan_ok=True), k
+
+
+@pytest.mark.real
+def test_symlinked_sequence_is_scored(real_data, tmp_path, capfd):
+    """A KITTI odometry tree whose ``sequences/00`` is a link to another disk: all 4 frames are scored, under
+    their paths in the tree, and nothing reaches stderr."""
+    scans = sorted((real_data / "kitti-hdl64").glob("kitti_raw_seqA_*.bin"))[:4]
+    root, disk = tmp_path / "kitti", tmp_path / "disk2"
+    for folder, frames in ((disk / "velodyne", scans[:2]), (root / "sequences" / "01" / "velodyne", scans[2:])):
+        folder.mkdir(parents=True)
+        for i, scan in enumerate(frames):
+            shutil.copy(scan, folder / f"{i:06d}.bin")
+    (root / "sequences" / "00").symlink_to(disk, target_is_directory=True)
+    out = tmp_path / "out"
+    assert main(["evaluate", "--model", "nearest", "--compare", "--data", str(root), "--out", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text())["n_frames"] == 4
+    assert {r["frame"] for r in read_rows(out)} == {f"sequences/{s}/velodyne/{i:06d}.bin" for s in ("00", "01")
+                                                    for i in range(2)}
+    assert capfd.readouterr().err == ""
+
+
+@pytest.mark.real
+def test_stderr_is_clean_when_a_bin_is_empty(real_data, tmp_path):
+    """VLP-16 scans on their sensor leave the far bin of one frame empty: its metrics are undefined, which
+    summary.json (n_undefined) and table.md report; no warning reaches stderr (a child process, since pytest
+    would catch the warnings itself)."""
+    out = tmp_path / "out"
+    run = subprocess.run([sys.executable, "-m", "flashsr.cli", "evaluate", "--model", "nearest", "--compare",
+                          "--data", str(real_data / "velodyne-vlp16"), "--sensor", "vlp16", "--columns", "5",
+                          "--out", str(out)], capture_output=True, text=True, timeout=300,
+                         env={k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"})
+    assert (run.returncode, run.stderr) == (0, "")
+    undefined = json.loads((out / "summary.json").read_text())["results"]["nearest"]["tulip"]["n_undefined"]
+    assert undefined["mae_far"] == 1 and "Frames with an undefined value, excluded from that mean" in run.stdout
