@@ -28,6 +28,7 @@ import json
 import math
 import itertools
 import subprocess
+import sys
 from collections import deque
 from concurrent.futures import Future
 from functools import partial
@@ -257,11 +258,20 @@ def surface_markdown(summary: dict) -> list[str]:
 Frame = tuple[str, Callable[[], np.ndarray]]
 
 
+def scan_image(path: Path, sensor: Sensor, columns: int | None = None) -> np.ndarray:
+    """The ``(H, W)`` metres range image of a scan file on ``sensor``, refused when its points do not fit the
+    sensor's field of view; points dropped when reading it (NaN, beyond 10 km) are one ``note:`` line on stderr
+    each, not a warning."""
+    notes: list[str] = []
+    image = load_range_image(path, sensor, columns=columns, check_fov=True, notes=notes)
+    for note in notes:
+        tqdm.write(f"note: {note}", file=sys.stderr)
+    return image
+
+
 def scan_frames(files: list[Path], root: Path, sensor: Sensor, columns: int | None = None) -> list[Frame]:
-    """The frames of scan files: each projected with ``sensor`` when loaded, refused when its points do not fit
-    the sensor's field of view."""
-    return [(str(f.relative_to(root)), partial(load_range_image, f, sensor, columns=columns, check_fov=True))
-            for f in files]
+    """The frames of scan files (:func:`scan_image`, when loaded)."""
+    return [(str(f.relative_to(root)), partial(scan_image, f, sensor, columns)) for f in files]
 
 
 def capture_frames(capture: Capture, sensor: Sensor, limit: int | None = None) -> Iterator[Frame]:

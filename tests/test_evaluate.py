@@ -275,3 +275,24 @@ def test_stderr_is_clean_when_a_bin_is_empty(real_data, tmp_path):
     assert (run.returncode, run.stderr) == (0, "")
     undefined = json.loads((out / "summary.json").read_text())["results"]["nearest"]["tulip"]["n_undefined"]
     assert undefined["mae_far"] == 1 and "Frames with an undefined value, excluded from that mean" in run.stdout
+
+
+@pytest.mark.real
+def test_points_dropped_are_one_note_line(real_data, tmp_path, capfd):
+    """A scan with NaN points is scored without them; stderr holds one line naming the file, and no warning
+    (two lines, the second a line of flashsr's source) is raised."""
+    import warnings
+
+    import numpy as np
+
+    points = np.fromfile(real_data / "kitti-hdl64" / SCANS[0], np.float32).reshape(-1, 4)
+    points[:5, 0] = np.nan
+    (tmp_path / "data").mkdir()
+    points.tofile(tmp_path / "data" / "nan.bin")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["evaluate", "--model", "nearest", "--compare", "--data", str(tmp_path / "data"),
+                     "--out", str(tmp_path / "out")]) == 0
+    assert not caught
+    assert capfd.readouterr().err == (f"note: {tmp_path / 'data' / 'nan.bin'}: dropped 5 of {len(points)} points "
+                                      "with NaN/Inf coordinates or coordinates beyond 10000 m\n")

@@ -19,12 +19,13 @@ from flashsr.sensors import Sensor
 
 
 def load_range_image(path: "str | Path", sensor: Sensor, *, columns: int | None = None,
-                     check_fov: bool = False) -> np.ndarray:
+                     check_fov: bool = False, notes: list[str] | None = None) -> np.ndarray:
     """A frame as an ``(H, W)`` float32 range image in metres for ``sensor``.
 
     Scan files are projected with :func:`flashsr.projection.project`; a ``.npy`` range image (from
     ``flashsr prepare`` or a destaggered Ouster image) is read as is and must match the sensor's shape.
-    ``check_fov``: refuse a scan of another sensor (:func:`flashsr.projection.check_sensor_fit`).
+    ``check_fov``: refuse a scan of another sensor (:func:`flashsr.projection.check_sensor_fit`). ``notes``: as
+    in :func:`flashsr.io.read_scan` (points dropped are noted there instead of warned).
     """
     path = Path(path)
     if scan_suffix(path) == ".npy":
@@ -36,7 +37,7 @@ def load_range_image(path: "str | Path", sensor: Sensor, *, columns: int | None 
         if arr is not None and (arr.ndim == 2 and arr.shape[1] > 16 or arr.ndim == 3):
             raise ScanFileError(path, f"range image of shape {arr.shape} does not match sensor {sensor.name!r} "
                                       f"({sensor.beams}, {sensor.width})")
-    points = read_scan(path, columns=columns)
+    points = read_scan(path, columns=columns, notes=notes)
     if check_fov:
         check_sensor_fit(points, sensor, path)
     return project(points, sensor).range
