@@ -296,3 +296,46 @@ def test_points_dropped_are_one_note_line(real_data, tmp_path, capfd):
     assert not caught
     assert capfd.readouterr().err == (f"note: {tmp_path / 'data' / 'nan.bin'}: dropped 5 of {len(points)} points "
                                       "with NaN/Inf coordinates or coordinates beyond 10000 m\n")
+
+
+class _FixedOutput(torch.nn.Module):
+    """A stub model whose raw prediction is ``out_m`` ``(H, W)`` metres whatever its input."""
+
+    upscale = 4
+
+    def __init__(self, out_m):
+        super().__init__()
+        from flashsr.projection import to_network
+
+        self.register_buffer("y", to_network(torch.as_tensor(out_m))[None, None])
+
+    def forward(self, x):
+        return self.y.expand(x.shape[0], -1, -1, -1)
+
+
+@pytest.mark.parametrize("protocol", ["tulip", "valid"])
+def test_mae_is_that_of_the_raw_prediction_by_hand(tmp_path, protocol):
+    """evaluate's MAE is taken on the raw prediction with only the protocol's 2-80 m window applied, whatever
+    the Upsampler's own output range (here 2-50 m). GT 20 m everywhere; the model predicts 23 m on the 16
+    measured rows (error 3) and, on the 48 other rows, 90 m in columns 0-63 (outside the window: 0, error 20),
+    60 m in columns 64-127 (error 40) and 21 m elsewhere (error 1). Copying the measured rows back before the
+    MAE gives 3.46875 m, clipping to the Upsampler's 2-50 m (Upsampler.finish) 3.28125 m."""
+    import numpy as np
+
+    from flashsr.evaluate import scan_frames, score
+    from flashsr.infer import Upsampler
+    from flashsr.metrics import DEFAULT_BINS
+
+    sensor = get_sensor("kitti-tulip")
+    gt = np.full((sensor.beams, sensor.width), 20.0, np.float32)
+    raw = np.full_like(gt, 21.0)
+    raw[:, :64], raw[:, 64:128] = 90.0, 60.0
+    raw[0::4] = 23.0
+    np.save(tmp_path / "frame.npy", gt)
+    up = Upsampler(_FixedOutput(raw), sensor=sensor, valid_range=(2.0, 50.0))
+    (_, _, _, metrics), = score({"stub": up}, scan_frames([tmp_path / "frame.npy"], tmp_path, sensor), sensor,
+                                (protocol,), device="cpu", mc_samples=0, voxel_size=0.1, bins=DEFAULT_BINS)
+    by_hand = (16 * 1024 * 3 + 48 * 64 * 20 + 48 * 64 * 40 + 48 * 896 * 1) / (64 * 1024)
+    assert by_hand == 4.21875
+    assert metrics["mae"] == pytest.approx(by_hand, rel=1e-5)
+    assert metrics["mae_near"] == pytest.approx(by_hand, rel=1e-5) and math.isnan(metrics["mae_far"])
