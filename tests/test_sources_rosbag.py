@@ -14,8 +14,9 @@ from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial import cKDTree
 
-from flashsr.infer import Upsampler
+from flashsr.infer import Upsampler, target_sensor
 from flashsr.io import read_scan
+from flashsr.projection import point_rows
 from flashsr.sensors import get_sensor
 from flashsr.sources import is_bag
 from flashsr.sources import rosbag as rb
@@ -49,18 +50,45 @@ def _decoded(path: Path, topic: str) -> list:
 
 # --- real bags ----------------------------------------------------------------------------------------------------
 
+def _measured_rows_geometry(cloud, out: np.ndarray, factor: int = 4) -> None:
+    """``out`` (x, y, z, intensity, confidence) is ``cloud`` with beams dropped to rows ``0::factor`` and
+    up-sampled back: first the input points of the measured rows, bit-exactly, in their order and complete
+    (their count per row is the input's; per ring too, where rings are the rows), confidence 1; then predicted
+    points only, confidence in [0, 1], on the other rows, at most one per pixel."""
+    sensor = cloud.sensor
+    rows = point_rows(cloud.points, sensor)
+    measured = cloud.points[(rows >= 0) & (rows % factor == 0)]
+    n = len(measured)
+    np.testing.assert_array_equal(out[:n, :4], measured)
+    assert (out[:n, 4] == 1).all() and ((out[n:, 4] >= 0) & (out[n:, 4] < 1)).all() and len(out) > n
+    per_row = np.bincount(point_rows(out[:n], sensor), minlength=sensor.beams)
+    want = np.bincount(rows[rows % factor == 0], minlength=sensor.beams)
+    np.testing.assert_array_equal(per_row, want)
+    if (rows == cloud.ring).all():  # Velodyne: ring = row
+        np.testing.assert_array_equal(np.bincount(cloud.ring[(rows % factor == 0)], minlength=sensor.beams), want)
+    new_rows = point_rows(out[n:], sensor)
+    assert (new_rows % factor != 0).mean() > 0.99  # the predicted rows, up to rounding at the emitters
+    assert np.bincount(new_rows[new_rows >= 0], minlength=sensor.beams).max() <= sensor.width
+
+
 @pytest.mark.real
 @pytest.mark.parametrize("name", sorted(REAL_BAGS))
 def test_real_bag_copied_intact_plus_upsampled_topic(bags: Path, tmp_path: Path, name: str):
+    """Every message copied intact, plus one cloud per cloud up-sampled as ``flashsr upsample --drop-beams 4``
+    does (rows 0::4 kept, bilinear_skip on the cloud's own sensor); Luminar has no beam layout and goes through
+    unchanged (with confidence 1)."""
     topic, count, out_topic = REAL_BAGS[name]
     src, dst = bags / name, tmp_path / f"out_{name}"
     clouds = list(rb.iter_clouds(src))  # the only supported topic is found without topic=
     assert len(clouds) == count and all(len(c.points) > 1000 for c in clouds)
-    def fake_upsample(c):  # every 3rd point, with a confidence column as Upsampler.upsample gives
-        pts = c.points[::3]
-        return np.concatenate([pts, np.linspace(0, 1, len(pts), dtype=np.float32)[:, None]], 1)
 
-    report = rb.write_upsampled_bag(src, dst, topic, fake_upsample)
+    def upsample(c):
+        if c.sensor is None:
+            return np.concatenate([c.points, np.ones((len(c.points), 1), np.float32)], 1)
+        up = Upsampler.from_name("bilinear_skip", sensor=c.sensor)
+        return up.upsample(c.points, sensor=target_sensor(up, c.sensor, drop_beams=4), drop_beams=4)
+
+    report = rb.write_upsampled_bag(src, dst, topic, upsample)
     assert (report.clouds, report.out_topic, report.messages) == (count, out_topic, len(_messages(src)))
     assert rb.bag_format(dst) == rb.bag_format(src)
     out = _messages(dst)
@@ -71,11 +99,13 @@ def test_real_bag_copied_intact_plus_upsampled_topic(bags: Path, tmp_path: Path,
     for cloud, msg in zip(clouds, _decoded(dst, out_topic)):
         assert [f.name for f in msg.fields] == ["x", "y", "z", "intensity", "confidence"]
         assert (rb._stamp_ns(msg.header), msg.header.frame_id) == (cloud.stamp_ns, cloud.frame_id)
-        back = rb._cloud_from_pointcloud2(msg, "out", 0, 0).points
-        np.testing.assert_array_equal(back, cloud.points[::3])
-        confidence = rb.pointcloud2_fields(msg)["confidence"] if "confidence" in rb.pointcloud2_fields(msg) else \
-            np.frombuffer(bytes(msg.data), "<f4").reshape(-1, 5)[:, 4]
-        np.testing.assert_array_equal(confidence, np.linspace(0, 1, len(back), dtype=np.float32))
+        back = np.frombuffer(bytes(msg.data), "<f4").reshape(-1, 5)  # independent of flashsr's decoder
+        assert (msg.point_step, msg.width * msg.height, msg.is_bigendian) == (20, len(back), False)
+        np.testing.assert_array_equal(rb._cloud_from_pointcloud2(msg, "out", 0, 0).points, back[:, :4])
+        if cloud.sensor is None:
+            np.testing.assert_array_equal(back, upsample(cloud))
+        else:
+            _measured_rows_geometry(cloud, back)
 
 
 @pytest.mark.real
