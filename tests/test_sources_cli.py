@@ -1,10 +1,15 @@
 """Sensor captures and ROS bags through the commands: ``upsample``, ``evaluate``, ``prepare``, ``figure``."""
 import json
+import warnings
 
 import numpy as np
 import pytest
+from rosbags.highlevel import AnyReader
 
 from flashsr.cli import main
+from flashsr.infer import Upsampler, target_sensor
+from flashsr.projection import column_azimuths
+from flashsr.sources import open_capture
 
 CAPTURES = [  # (capture in pcap/, its decoded first rotation, extra options)
     ("hdl32_example.pcap", "velodyne-hdl32e/hdl32e_frame0.bin", []),
@@ -14,6 +19,21 @@ CAPTURES = [  # (capture in pcap/, its decoded first rotation, extra options)
     ("OS-1-128_v2.3.0_1024x10_lb_n3.pcap", "ouster-os1-128/OS-1-128_v2.3.0_1024x10_lb_n3_frame0.bin", []),
     ("ouster_example.pcap", "ouster-os1-64/rustlidarutils_ouster_example_frame0.bin", []),
 ]
+
+
+def assert_on_rays_of_predicted_rows(points: np.ndarray, sensor, factor: int = 4) -> None:
+    """Every point ``(N, >=3)`` lies on the ray of a pixel of ``sensor`` in a predicted row (not ``0::factor``):
+    its azimuth on the column grid and its elevation, seen from its row's emitter, that row's (to 1e-4 degrees;
+    float32 coordinates give 3e-6), from the sensor's own angles rather than flashsr's projection."""
+    x, y, z = points[:, :3].astype(np.float64).T
+    step = 360.0 / sensor.width
+    u = (np.degrees(np.arctan2(y, x)) - np.degrees(column_azimuths(sensor)[0])) / step
+    assert (np.abs(u - np.round(u)) * step).max() < 1e-4
+    elev, heights, dist = sensor.row_elevations_deg(), sensor.row_heights_m(), np.hypot(x, y)
+    for chunk in np.array_split(np.arange(len(x)), max(1, len(x) * sensor.beams // 2**22)):  # 32 MB at a time
+        miss = np.abs(np.degrees(np.arctan2(z[chunk, None] - heights, dist[chunk, None])) - elev)
+        row = miss.argmin(1)
+        assert miss[np.arange(len(row)), row].max() < 1e-4 and (row % factor != 0).all()
 
 
 @pytest.mark.parametrize("capture, reference, extra", CAPTURES, ids=[c[0] for c in CAPTURES])
@@ -31,6 +51,14 @@ def test_every_capture_upsamples_to_full_rotations_that_keep_the_decoded_points(
     assert len(dense) > 1.5 * len(ref)  # the predicted rows were added ...
     np.testing.assert_array_equal(dense[: len(ref), :5], ref)  # ... after the rotation's own points, bit for bit
     assert (dense[: len(ref), 5] == 1).all() and ((dense[len(ref):, 5] > 0) & (dense[len(ref):, 5] <= 1)).all()
+    # every value written is that of the Python API on the independently decoded rotation
+    with warnings.catch_warnings():  # velodyne_vlp16.pcap: HDL-32E's product id, decoded as a VLP-16 as asked
+        warnings.simplefilter("ignore", UserWarning)
+        sensor = open_capture(real_data / "pcap" / capture, sensor=extra[1] if extra else None).sensor
+    up = Upsampler.from_name("bilinear_skip")
+    target = target_sensor(up, sensor)
+    np.testing.assert_array_equal(dense, up.upsample(ref, sensor=target, keep="all"))
+    assert_on_rays_of_predicted_rows(dense[len(ref):], target)
     text = capsys.readouterr().out
     assert f"written {len(files)} rotation(s), skipped 0 existing" in text and "partial one(s) dropped" in text
     assert main(args) == 0  # a rerun resumes: every finished rotation is kept
@@ -85,9 +113,17 @@ def test_a_packet_bag_is_upsampled_onto_its_sensor_made_denser(real_data, tmp_pa
     assert "4 messages copied, 4 clouds up-sampled onto /flashsr/points" in text
     from flashsr.sources import rosbag
 
-    clouds = list(rosbag.iter_clouds(tmp_path / "dense", "/flashsr/points"))
-    inputs = list(rosbag.iter_clouds(src))
-    assert len(clouds) == 4
-    for dense, sparse in zip(clouds, inputs):
-        assert len(dense.points) > 1.5 * len(sparse.points)
-        np.testing.assert_array_equal(dense.points[: len(sparse.points), :3], sparse.points[:, :3])
+    with AnyReader([tmp_path / "dense"]) as reader:  # decoded without flashsr
+        conns = [c for c in reader.connections if c.topic == "/flashsr/points"]
+        msgs = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages(conns)]
+    assert len(msgs) == 4 and all((m.point_step, m.is_bigendian) == (20, False) for m in msgs)
+    up = Upsampler.from_name("bilinear_skip")
+    for msg, sparse in zip(msgs, rosbag.iter_clouds(src)):
+        assert [f.name for f in msg.fields] == ["x", "y", "z", "intensity", "confidence"]
+        dense = np.frombuffer(bytes(msg.data), "<f4").reshape(-1, 5)
+        assert len(dense) > 1.5 * len(sparse.points)
+        np.testing.assert_array_equal(dense[: len(sparse.points), :4], sparse.points)  # the input, bit for bit
+        assert (dense[: len(sparse.points), 4] == 1).all()
+        target = target_sensor(up, sparse.sensor)
+        np.testing.assert_array_equal(dense, up.upsample(sparse.points, sensor=target))
+        assert_on_rays_of_predicted_rows(dense[len(sparse.points):], target)
