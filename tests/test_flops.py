@@ -1,4 +1,4 @@
-"""The FLOP counter against hand counts, and the matrix-product peak."""
+"""The FLOP counter against hand counts, and the matrix-product peak against a product timed beside it."""
 import pytest
 import torch
 from torch import nn
@@ -43,6 +43,41 @@ def test_model_flops_scale_with_the_input_width(name):
     assert wide == pytest.approx(2 * narrow, rel=0.15)
 
 
+def _timed_product_gflops(dtype: torch.dtype, n: int, repeats: int) -> float:
+    """GFLOP/s of the fastest of ``repeats`` products timed here, independently of flashsr.flops: ``a @ b``, or
+    for int8 a dynamically quantised linear layer applied to ``a``."""
+    import time
+
+    from flashsr.bench import quantize_linear
+
+    gen = torch.Generator().manual_seed(1)
+    a = torch.randn(n, n, generator=gen)
+    if dtype == torch.int8:
+        layer = quantize_linear(nn.Linear(n, n, bias=False))
+        product = lambda: layer(a)  # noqa: E731
+    else:
+        a, b = a.to(dtype), torch.randn(n, n, generator=gen).to(dtype)
+        product = lambda: a @ b  # noqa: E731
+    best = float("inf")
+    with torch.inference_mode():
+        product()
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            product()
+            best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best / 1e9
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.int8])
-def test_peak_is_a_positive_rate(dtype):
-    assert matmul_peak_gflops(dtype, n=128, repeats=2) > 0
+def test_peak_is_the_rate_of_a_product_timed_beside_it(dtype):
+    """The peak agrees within 1.5x with the same product timed here (interleaved, fastest of each: on a shared
+    machine the rate swings 50x between seconds, measured 1.5-115 GFLOP/s for float32 n=256, but two
+    interleaved maxima agreed within 1.25x); a FLOP count or timing off by 2x fails. float32 also stays under
+    64 FLOP per cycle (two AVX-512 FMA units) at 5 GHz on every thread torch uses."""
+    n, peaks, timed = 256, [], []
+    for _ in range(5):
+        peaks.append(matmul_peak_gflops(dtype, n=n, repeats=3))
+        timed.append(_timed_product_gflops(dtype, n, repeats=3))
+    assert 1 / 1.5 < max(peaks) / max(timed) < 1.5, (peaks, timed)
+    if dtype == torch.float32:
+        assert max(peaks) < torch.get_num_threads() * 64 * 5.0
