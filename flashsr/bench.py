@@ -14,7 +14,8 @@ Method:
 - Input: seeded ``(batch, 1, height, width)`` network-space images. All PyTorch calls run under
   ``torch.inference_mode()`` on models in ``eval()``.
 - Each row is warmed up (``warmup`` calls; the first compiled call compiles), its peak memory is measured in one
-  extra call, then ``repeats`` rounds time every row once per round (round-robin, starting row rotated each round)
+  extra call (a ``compile``/``graphs`` row must have compiled a graph by then, counted by ``torch._dynamo``, or
+  it failed: ``torch.compile`` falls back to eager without a word when its errors are suppressed), then ``repeats`` rounds time every row once per round (round-robin, starting row rotated each round)
   so that machine noise hits all rows alike.
 - Timing: ``time.perf_counter`` on CPU; on CUDA, CUDA events around the call and a synchronise (onnxruntime calls
   are synchronous and timed with ``perf_counter`` after a synchronise).
@@ -54,6 +55,7 @@ from flashsr.models import create_model, list_models
 from flashsr.models.mc_dropout import mc_predict
 
 MODES = ("eager", "compile", "graphs", "onnx", "bf16", "int8")
+COMPILED_MODES = ("compile", "graphs")  # torch.compile rows, whose compiled graphs are counted
 PEAK_DTYPE = {"bf16": torch.bfloat16, "int8": torch.int8}  # other modes: float32
 
 
@@ -70,6 +72,8 @@ class Row:
     peak_mb: float | None = None
     gflop: float | None = None
     error: str | None = None
+    #: ``compile``/``graphs`` rows: graphs dynamo compiled for the row (0: ``torch.compile`` ran it eagerly)
+    compiled_graphs: int | None = None
     call: Callable[[], Any] | None = field(default=None, repr=False)
 
     def stats(self) -> dict[str, Any]:
@@ -286,13 +290,23 @@ def build_rows(models: list[str], modes: list[str], x: torch.Tensor, *, mc_sampl
     return rows
 
 
+def graphs_compiled() -> int:
+    """Graphs dynamo has compiled in this process so far (``torch._dynamo`` counters): a compile that fails
+    with suppressed errors, or a frame dynamo gives up on, runs eagerly and compiles none."""
+    from torch._dynamo.utils import counters
+
+    return counters["stats"]["unique_graphs"]
+
+
 def run_rows(rows: list[Row], device: torch.device, *, repeats: int, warmup: int) -> None:
-    """Warm up, measure memory, then time all working rows round-robin (fills ``times``/``peak_mb``/``error``)."""
+    """Warm up, measure memory, then time all working rows round-robin (fills ``times``/``peak_mb``/``error``
+    and ``compiled_graphs``: a compiled row whose warm-up and memory calls compiled no graph ran eagerly, and is
+    an error rather than timings under the name compile)."""
     with torch.inference_mode():
         for row in rows:
             if row.error:
                 continue
-            torch_mode = row.mode != "onnx"
+            torch_mode, before = row.mode != "onnx", graphs_compiled()
             try:
                 if not torch_mode:
                     row.peak_mb = peak_memory_mb(row.call, device, torch_mode)
@@ -302,6 +316,10 @@ def run_rows(rows: list[Row], device: torch.device, *, repeats: int, warmup: int
                     row.peak_mb = peak_memory_mb(row.call, device, torch_mode)
             except Exception as e:  # noqa: BLE001
                 row.error = f"{type(e).__name__}: {e}"
+            if row.mode in COMPILED_MODES and not row.error:
+                row.compiled_graphs = graphs_compiled() - before
+                if not row.compiled_graphs:
+                    row.error = "torch.compile ran the model eagerly (no graph compiled)"
         live = [r for r in rows if not r.error]
         for r in range(repeats):
             k = r % max(len(live), 1)
@@ -363,7 +381,8 @@ def format_report(stats: list[dict[str, Any]], modes: list[str], machine: dict[s
         frac = f"{100 * s['peak_fraction']:.1f}%" if "peak_fraction" in s else "-"
         lines.append(f"{s['label']:<{width}} | {s['mode']:<7} | {1000 * s['latency_median_s']:>9.2f} | "
                      f"{1000 * s['latency_p90_s']:>8.2f} | {s['fps']:>7.1f} | {s['throughput_fps']:>8.1f} | "
-                     f"{peak:>8} | {gflop:>7} | {rate:>7} | {frac:>7} | {s['params']:,}")
+                     f"{peak:>8} | {gflop:>7} | {rate:>7} | {frac:>7} | {s['params']:,}"
+                     + (f" | {s['compiled_graphs']} graph(s) compiled" if s.get("compiled_graphs") else ""))
     return "\n".join(lines)
 
 

@@ -61,8 +61,11 @@ def test_compile_and_bf16_modes(capsys):
     # emulated and takes minutes
     assert main(["benchmark", "--models", "bicubic", "--modes", "eager,compile,bf16", "--repeats", "2",
                  "--mc-samples", "0", "--width", "256", "--warmup", "1", "--peak-size", "256"]) == 0
-    header = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("Method"))
+    text = capsys.readouterr().out
+    header = next(line for line in text.splitlines() if line.startswith("Method"))
     assert [cell.strip() for cell in header.split("|")] == ["Method", "eager", "compile", "bf16"]
+    compiled = next(line for line in text.splitlines() if line.startswith("bicubic") and "| compile |" in line)
+    assert compiled.endswith(" | 1 graph(s) compiled")  # the compiled path really ran
 
 
 def test_int8_mode_quantises_the_linear_layers(tmp_path, capsys):
@@ -87,3 +90,25 @@ def test_int8_mode_quantises_the_linear_layers(tmp_path, capsys):
     fractions = {r["mode"]: r["peak_fraction"] for r in data["results"]}
     assert set(fractions) == {"eager", "bf16", "int8"} and all(f > 0 for f in fractions.values())
 
+
+
+def test_compile_that_falls_back_to_eager_is_a_failed_row(monkeypatch, tmp_path, capsys):
+    """torch.compile with suppressed errors runs the model eagerly without a word; the benchmark counts the
+    graphs dynamo compiled for the row and reports a compile row with none as failed, not as compiled timings."""
+    import torch
+
+    def failing(gm, example_inputs):
+        raise RuntimeError("no compiler here")
+
+    real = torch.compile
+    monkeypatch.setattr(torch._dynamo.config, "suppress_errors", True)
+    monkeypatch.setattr(torch, "compile", lambda model, **kw: real(model, backend=failing))
+    out = tmp_path / "b.json"
+    assert main(["benchmark", "--models", "bilinear", "--modes", "eager,compile", "--repeats", "1",
+                 "--mc-samples", "0", "--width", "64", "--warmup", "0", "--peak-size", "64", "--json",
+                 str(out)]) == 1
+    assert "failed: bilinear [compile]: torch.compile ran the model eagerly (no graph compiled)" in \
+        capsys.readouterr().out
+    rows = {r["mode"]: r for r in json.loads(out.read_text())["results"]}
+    assert rows["compile"]["compiled_graphs"] == 0 and rows["eager"]["compiled_graphs"] is None
+    torch._dynamo.reset()
