@@ -17,7 +17,10 @@ protocols since it only uses valid ground-truth pixels: ``summary.json`` ``"surf
 
 Every argument is checked before any model runs (exit 2). A scan that cannot be read, or whose points do not fit
 the sensor's field of view (a scan of another sensor, :func:`flashsr.projection.check_sensor_fit`), is listed on
-stdout and in ``summary.json`` ``"failed"``, the others are scored and written, and the command exits 1.
+stdout and in ``summary.json`` ``"failed"``, the others are scored and written, and the command exits 1. Points
+dropped from a scan (NaN, beyond 10 km) are one ``note:`` line on stderr; a metric with nothing to average (an
+empty range bin) is counted in ``summary.json`` ``n_undefined`` and ``table.md``, not warned about. Folders are
+walked with :func:`flashsr.data.find_scans`, which follows linked folders and files.
 """
 from __future__ import annotations
 
