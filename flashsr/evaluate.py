@@ -17,7 +17,10 @@ protocols since it only uses valid ground-truth pixels: ``summary.json`` ``"surf
 
 Every argument is checked before any model runs (exit 2). A scan that cannot be read, or whose points do not fit
 the sensor's field of view (a scan of another sensor, :func:`flashsr.projection.check_sensor_fit`), is listed on
-stdout and in ``summary.json`` ``"failed"``, the others are scored and written, and the command exits 1.
+stdout and in ``summary.json`` ``"failed"``, the others are scored and written, and the command exits 1. Points
+dropped from a scan (NaN, beyond 10 km) are one ``note:`` line on stderr; a metric with nothing to average (an
+empty range bin) is counted in ``summary.json`` ``n_undefined`` and ``table.md``, not warned about. Folders are
+walked with :func:`flashsr.data.find_scans`, which follows linked folders and files.
 """
 from __future__ import annotations
 
@@ -28,6 +31,7 @@ import json
 import math
 import itertools
 import subprocess
+import sys
 from collections import deque
 from concurrent.futures import Future
 from functools import partial
@@ -50,7 +54,8 @@ from flashsr.models import is_learned
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.models.interpolate import BASELINES
 from flashsr.parallel import lookahead, prefetch, worker_pool
-from flashsr.metrics import DEFAULT_BINS, PROTOCOLS, RANGE_WINDOW, aggregate, check_bins, evaluate_frame, metric_name
+from flashsr.metrics import (DEFAULT_BINS, PROTOCOLS, RANGE_WINDOW, aggregate, check_bins, evaluate_frame, metric_name,
+                             undefined_counted)
 from flashsr.projection import downsample
 from flashsr.sensors import Sensor
 from flashsr.sources import Capture, is_capture, rotation_image, rotation_name
@@ -258,11 +263,20 @@ def surface_markdown(summary: dict) -> list[str]:
 Frame = tuple[str, Callable[[], np.ndarray]]
 
 
+def scan_image(path: Path, sensor: Sensor, columns: int | None = None) -> np.ndarray:
+    """The ``(H, W)`` metres range image of a scan file on ``sensor``, refused when its points do not fit the
+    sensor's field of view; points dropped when reading it (NaN, beyond 10 km) are one ``note:`` line on stderr
+    each, not a warning."""
+    notes: list[str] = []
+    image = load_range_image(path, sensor, columns=columns, check_fov=True, notes=notes)
+    for note in notes:
+        tqdm.write(f"note: {note}", file=sys.stderr)
+    return image
+
+
 def scan_frames(files: list[Path], root: Path, sensor: Sensor, columns: int | None = None) -> list[Frame]:
-    """The frames of scan files: each projected with ``sensor`` when loaded, refused when its points do not fit
-    the sensor's field of view."""
-    return [(str(f.relative_to(root)), partial(load_range_image, f, sensor, columns=columns, check_fov=True))
-            for f in files]
+    """The frames of scan files (:func:`scan_image`, when loaded)."""
+    return [(str(f.relative_to(root)), partial(scan_image, f, sensor, columns)) for f in files]
 
 
 def capture_frames(capture: Capture, sensor: Sensor, limit: int | None = None) -> Iterator[Frame]:
@@ -273,6 +287,13 @@ def capture_frames(capture: Capture, sensor: Sensor, limit: int | None = None) -
 
 def _load(frame: Frame) -> np.ndarray:
     return frame[1]()
+
+
+def _frame_metrics(*args, **kwargs) -> dict[str, float]:
+    """:func:`evaluate_frame` whose undefined values are NaN without a warning: :func:`run` counts them
+    (``n_undefined``) and reports them in ``summary.json`` and ``table.md``."""
+    with undefined_counted():
+        return evaluate_frame(*args, **kwargs)
 
 
 def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sensor, protocols: tuple[str, ...],
@@ -314,7 +335,7 @@ def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sen
                 pred = preds[name][k]
                 for protocol in protocols:
                     queued.append((name, protocol, frame, pool.submit(
-                        evaluate_frame, pred, gt, sensor, protocol, up.factor, voxel_size=voxel_size, bins=bins)))
+                        _frame_metrics, pred, gt, sensor, protocol, up.factor, voxel_size=voxel_size, bins=bins)))
                 if surface is not None:
                     rows = (up.factor, up.offset)
                     if rows not in classes:
@@ -346,6 +367,24 @@ def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sen
     return scores
 
 
+def _models_and_frames(args: argparse.Namespace, models: list[str]
+                       ) -> tuple[dict[str, Upsampler], Sensor, Iterable[Frame], int | None]:
+    """The models, their sensor, the frames of ``--data`` and their number (None for a capture: its rotations
+    are counted as they are decoded); :class:`UsageError` for data without scans."""
+    if is_capture(args.data):  # the capture says its sensor; --sensor only names a Velodyne model it does not say
+        capture = load_capture(args.data, sensor=args.sensor)
+        upsamplers, sensor = load_upsamplers(models, args.device, capture.sensor, args.edge_filter)
+        return upsamplers, sensor, capture_frames(capture, sensor, args.limit), None
+    check_input(args.data, folder=True)
+    files = find_scans(args.data)[: args.limit]
+    if not files:
+        raise UsageError(f"--data {args.data}: no scan files found")
+    sensor = load_sensor(args.sensor) if args.sensor else None
+    upsamplers, sensor = load_upsamplers(models, args.device, sensor, args.edge_filter)
+    frames = scan_frames(files, args.data if args.data.is_dir() else args.data.parent, sensor, args.columns)
+    return upsamplers, sensor, frames, len(frames)
+
+
 def run(args: argparse.Namespace) -> int:
     with model_threads(args):
         return _run(args)
@@ -370,19 +409,7 @@ def _run(args: argparse.Namespace) -> int:
         check_bins(bins)
     except ValueError as e:
         raise UsageError(f"--bins: {first_line(e)}") from None
-    if is_capture(args.data):  # the capture says its sensor; --sensor only names a Velodyne model it does not say
-        capture = load_capture(args.data, sensor=args.sensor)
-        upsamplers, sensor = load_upsamplers(models, args.device, capture.sensor, args.edge_filter)
-        frames, total = capture_frames(capture, sensor, args.limit), None
-    else:
-        check_input(args.data, folder=True)
-        files = find_scans(args.data)[: args.limit]
-        if not files:
-            raise UsageError(f"--data {args.data}: no scan files found")
-        sensor = load_sensor(args.sensor) if args.sensor else None
-        upsamplers, sensor = load_upsamplers(models, args.device, sensor, args.edge_filter)
-        frames = scan_frames(files, args.data if args.data.is_dir() else args.data.parent, sensor, args.columns)
-        total = len(frames)
+    upsamplers, sensor, frames, total = _models_and_frames(args, models)
     if args.mc_samples and not dropout_layers(upsamplers[models[0]].model):
         raise UsageError(f"--mc-samples {args.mc_samples}: {models[0]} has no dropout layer (MC dropout needs one; "
                          "see docs/models.md, 'MC dropout')")
@@ -392,6 +419,8 @@ def _run(args: argparse.Namespace) -> int:
     scores = score(upsamplers, frames, sensor, protocols, device=args.device, mc_samples=args.mc_samples,
                    voxel_size=args.voxel_size, bins=bins, surface=surface, failed=failed, total=total,
                    batch=batch, workers=args.workers)
+    with undefined_counted():  # a class without pixels is n/a in table.md
+        surface_results = {m: surface[m].result() for m in models}
     n_frames = len({f for _, _, f, _ in scores}) + len(failed)
     if len(failed) == n_frames:
         raise WorkError(f"none of the {n_frames} scan(s) could be scored (listed above); nothing written")
@@ -405,7 +434,7 @@ def _run(args: argparse.Namespace) -> int:
         "results": {m: {p: aggregate(s for m2, p2, _, s in scores if (m2, p2) == (m, p)) for p in protocols}
                     for m in models},
         "surface_thresholds": SURFACE_THRESHOLDS,
-        "surface": {m: surface[m].result() for m in models},
+        "surface": surface_results,
     }
     table = table_markdown(summary)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -3,7 +3,10 @@ and clear errors."""
 import csv
 import json
 import math
+import os
 import shutil
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -238,3 +241,101 @@ def test_batched_scores_equal_one_frame_at_a_time(real_data):
         assert one.keys() == two.keys()
         for k in one:
             assert one[k] == pytest.approx(two[k], rel=1e-5, abs=1e-6, nan_ok=True), k
+
+
+@pytest.mark.real
+def test_symlinked_sequence_is_scored(real_data, tmp_path, capfd):
+    """A KITTI odometry tree whose ``sequences/00`` is a link to another disk: all 4 frames are scored, under
+    their paths in the tree, and nothing reaches stderr."""
+    scans = sorted((real_data / "kitti-hdl64").glob("kitti_raw_seqA_*.bin"))[:4]
+    root, disk = tmp_path / "kitti", tmp_path / "disk2"
+    for folder, frames in ((disk / "velodyne", scans[:2]), (root / "sequences" / "01" / "velodyne", scans[2:])):
+        folder.mkdir(parents=True)
+        for i, scan in enumerate(frames):
+            shutil.copy(scan, folder / f"{i:06d}.bin")
+    (root / "sequences" / "00").symlink_to(disk, target_is_directory=True)
+    out = tmp_path / "out"
+    assert main(["evaluate", "--model", "nearest", "--compare", "--data", str(root), "--out", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text())["n_frames"] == 4
+    assert {r["frame"] for r in read_rows(out)} == {f"sequences/{s}/velodyne/{i:06d}.bin" for s in ("00", "01")
+                                                    for i in range(2)}
+    assert capfd.readouterr().err == ""
+
+
+@pytest.mark.real
+def test_stderr_is_clean_when_a_bin_is_empty(real_data, tmp_path):
+    """VLP-16 scans on their sensor leave the far bin of one frame empty: its metrics are undefined, which
+    summary.json (n_undefined) and table.md report; no warning reaches stderr (a child process, since pytest
+    would catch the warnings itself)."""
+    out = tmp_path / "out"
+    run = subprocess.run([sys.executable, "-m", "flashsr.cli", "evaluate", "--model", "nearest", "--compare",
+                          "--data", str(real_data / "velodyne-vlp16"), "--sensor", "vlp16", "--columns", "5",
+                          "--out", str(out)], capture_output=True, text=True, timeout=300,
+                         env={k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"})
+    assert (run.returncode, run.stderr) == (0, "")
+    undefined = json.loads((out / "summary.json").read_text())["results"]["nearest"]["tulip"]["n_undefined"]
+    assert undefined["mae_far"] == 1 and "Frames with an undefined value, excluded from that mean" in run.stdout
+
+
+@pytest.mark.real
+def test_points_dropped_are_one_note_line(real_data, tmp_path, capfd):
+    """A scan with NaN points is scored without them; stderr holds one line naming the file, and no warning
+    (two lines, the second a line of flashsr's source) is raised."""
+    import warnings
+
+    import numpy as np
+
+    points = np.fromfile(real_data / "kitti-hdl64" / SCANS[0], np.float32).reshape(-1, 4)
+    points[:5, 0] = np.nan
+    (tmp_path / "data").mkdir()
+    points.tofile(tmp_path / "data" / "nan.bin")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["evaluate", "--model", "nearest", "--compare", "--data", str(tmp_path / "data"),
+                     "--out", str(tmp_path / "out")]) == 0
+    assert not caught
+    assert capfd.readouterr().err == (f"note: {tmp_path / 'data' / 'nan.bin'}: dropped 5 of {len(points)} points "
+                                      "with NaN/Inf coordinates or coordinates beyond 10000 m\n")
+
+
+class _FixedOutput(torch.nn.Module):
+    """A stub model whose raw prediction is ``out_m`` ``(H, W)`` metres whatever its input."""
+
+    upscale = 4
+
+    def __init__(self, out_m):
+        super().__init__()
+        from flashsr.projection import to_network
+
+        self.register_buffer("y", to_network(torch.as_tensor(out_m))[None, None])
+
+    def forward(self, x):
+        return self.y.expand(x.shape[0], -1, -1, -1)
+
+
+@pytest.mark.parametrize("protocol", ["tulip", "valid"])
+def test_mae_is_that_of_the_raw_prediction_by_hand(tmp_path, protocol):
+    """evaluate's MAE is taken on the raw prediction with only the protocol's 2-80 m window applied, whatever
+    the Upsampler's own output range (here 2-50 m). GT 20 m everywhere; the model predicts 23 m on the 16
+    measured rows (error 3) and, on the 48 other rows, 90 m in columns 0-63 (outside the window: 0, error 20),
+    60 m in columns 64-127 (error 40) and 21 m elsewhere (error 1). Copying the measured rows back before the
+    MAE gives 3.46875 m, clipping to the Upsampler's 2-50 m (Upsampler.finish) 3.28125 m."""
+    import numpy as np
+
+    from flashsr.evaluate import scan_frames, score
+    from flashsr.infer import Upsampler
+    from flashsr.metrics import DEFAULT_BINS
+
+    sensor = get_sensor("kitti-tulip")
+    gt = np.full((sensor.beams, sensor.width), 20.0, np.float32)
+    raw = np.full_like(gt, 21.0)
+    raw[:, :64], raw[:, 64:128] = 90.0, 60.0
+    raw[0::4] = 23.0
+    np.save(tmp_path / "frame.npy", gt)
+    up = Upsampler(_FixedOutput(raw), sensor=sensor, valid_range=(2.0, 50.0))
+    (_, _, _, metrics), = score({"stub": up}, scan_frames([tmp_path / "frame.npy"], tmp_path, sensor), sensor,
+                                (protocol,), device="cpu", mc_samples=0, voxel_size=0.1, bins=DEFAULT_BINS)
+    by_hand = (16 * 1024 * 3 + 48 * 64 * 20 + 48 * 64 * 40 + 48 * 896 * 1) / (64 * 1024)
+    assert by_hand == 4.21875
+    assert metrics["mae"] == pytest.approx(by_hand, rel=1e-5)
+    assert metrics["mae_near"] == pytest.approx(by_hand, rel=1e-5) and math.isnan(metrics["mae_far"])
