@@ -116,11 +116,11 @@ def test_a_packet_bag_is_upsampled_onto_its_sensor_made_denser(real_data, tmp_pa
     with AnyReader([tmp_path / "dense"]) as reader:  # decoded without flashsr
         conns = [c for c in reader.connections if c.topic == "/flashsr/points"]
         msgs = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages(conns)]
-    assert len(msgs) == 4 and all((m.point_step, m.is_bigendian) == (20, False) for m in msgs)
+    assert len(msgs) == 4 and all((m.point_step, m.is_bigendian) == (28, False) for m in msgs)
     up = Upsampler.from_name("bilinear_skip")
     for msg, sparse in zip(msgs, rosbag.iter_clouds(src)):
-        assert [f.name for f in msg.fields] == ["x", "y", "z", "intensity", "confidence"]
-        dense = np.frombuffer(bytes(msg.data), "<f4").reshape(-1, 5)
+        assert [f.name for f in msg.fields] == ["x", "y", "z", "intensity", "confidence", "ring", "time"]
+        dense = np.frombuffer(bytes(msg.data), "<f4").reshape(-1, 7)[:, :5]  # ring (uint16 + padding), time after
         assert len(dense) > 1.5 * len(sparse.points)
         np.testing.assert_array_equal(dense[: len(sparse.points), :4], sparse.points)  # the input, bit for bit
         assert (dense[: len(sparse.points), 4] == 1).all()
