@@ -115,3 +115,31 @@ def test_drop_beams_streams_a_full_resolution_ouster_with_its_shipped_model(real
     assert main(["stream", "--pcap", str(real_data / "pcap" / "ouster_example.pcap"), "--drop-beams", "2",
                  "--mcap", str(tmp_path / "x.mcap")]) == 2
     assert "--drop-beams 2: tulip_tiny_os1-64 up-samples by 4" in capsys.readouterr().err
+
+
+def test_a_model_of_another_sensor_is_refused_before_streaming(real_data, tmp_path, capsys):
+    pcap = str(real_data / "pcap" / "hdl32_example.pcap")
+    assert main(["stream", "--pcap", pcap, "--model", "tulip_tiny", "--mcap", str(tmp_path / "x.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: tulip_tiny was trained for sensor kitti-tulip") and err.count("\n") == 1
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_warm_up_runs_on_the_streams_sensor(real_data, tmp_path, monkeypatch):
+    """With the sensor known before the first packet (here from the capture), the warm-up up-samples onto its
+    target, so a compiled model compiles for the stream's shape, not for the model's default sensor."""
+    from flashsr.infer import Upsampler
+
+    seen = []
+    real = Upsampler.upsample
+
+    def spy(self, points, **kwargs):
+        seen.append((len(points), kwargs.get("sensor")))
+        return real(self, points, **kwargs)
+
+    monkeypatch.setattr(Upsampler, "upsample", spy)
+    pcap = str(real_data / "pcap" / "hdl32_example.pcap")
+    assert main(["stream", "--pcap", pcap, "--rate", "max", "--policy", "block", "--mcap", str(tmp_path / "x.mcap")]) \
+        == 0
+    (n, warm), (_, first) = seen[0], seen[1]
+    assert n == 0 and warm is not None and warm == first and warm.beams == 128  # hdl32e made 4x denser

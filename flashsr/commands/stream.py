@@ -212,13 +212,18 @@ def _run(args: argparse.Namespace, stop: stop_signals, threads: int) -> int:
         from flashsr.sources.velodyne import MODELS
 
         known = get_sensor(MODELS[model].sensor) if MODELS[model].sensor else None
-    from flashsr.infer import model_for
+    from flashsr.infer import SensorMismatch, model_for, target_sensor
 
     name = args.model or (model_for(known, drop_beams=args.drop_beams) if known else "bilinear_skip")
     upsampler = load_upsampler(name, device=args.device)
     if args.drop_beams is not None and args.drop_beams != upsampler.factor:
         raise UsageError(f"--drop-beams {args.drop_beams}: {name} up-samples by {upsampler.factor}; give "
                          f"--drop-beams {upsampler.factor}")
+    if known is not None:
+        try:
+            target_sensor(upsampler, known, args.drop_beams, name)
+        except SensorMismatch as e:
+            raise UsageError(first_line(e)) from None
     apply_output_policy(upsampler, args)
     apply_amp(upsampler, args)
     if args.compile:
@@ -247,7 +252,7 @@ def _run(args: argparse.Namespace, stop: stop_signals, threads: int) -> int:
     on_frame = (lambda frame: print(frame.line(), file=sys.stderr)) if args.verbose else None
     try:
         stats = live.run(receiver, decode, upsampler, publisher, policy=args.policy, frame_id=args.frame_id,
-                         drop_beams=args.drop_beams,
+                         drop_beams=args.drop_beams, sensor=known,
                          replay_packets=_looped(args.pcap, port, args.loop) if args.pcap else None,
                          realtime=args.rate == "realtime", on_frame=on_frame)
     except Exception as e:  # noqa: BLE001 - a failed stream is one line; what was published is kept

@@ -72,13 +72,23 @@ class _RotationUpsampler:
         self.upsampler, self.drop_beams = upsampler, drop_beams
         self.targets: dict[Sensor, Sensor] = {}
 
-    def upsample(self, rotation: Rotation) -> tuple[Rotation, DenseCloud]:
-        from flashsr.infer import kept_rows, target_sensor
+    def warm_up(self, sensor: Sensor | None) -> None:
+        """Up-sample an empty scan onto ``sensor``'s target (None: the up-sampler's default sensor), so the first
+        rotation pays no set-up (a compiled model compiles here, for that shape)."""
+        target = None if sensor is None else self._target(sensor)
+        self.upsampler.upsample(np.zeros((0, 4), np.float32), sensor=target)
 
-        up = self.upsampler
-        if rotation.sensor not in self.targets:
-            self.targets[rotation.sensor] = target_sensor(up, rotation.sensor, self.drop_beams)
-        target = self.targets[rotation.sensor]
+    def _target(self, sensor: Sensor) -> Sensor:
+        from flashsr.infer import target_sensor
+
+        if sensor not in self.targets:
+            self.targets[sensor] = target_sensor(self.upsampler, sensor, self.drop_beams)
+        return self.targets[sensor]
+
+    def upsample(self, rotation: Rotation) -> tuple[Rotation, DenseCloud]:
+        from flashsr.infer import kept_rows
+
+        up, target = self.upsampler, self._target(rotation.sensor)
         dense = up.upsample(rotation.points[:, :4], sensor=target, drop_beams=self.drop_beams)
         measured = (np.ones(len(rotation.points), bool) if self.drop_beams is None
                     else kept_rows(rotation.points, target, up.factor, up.offset))
@@ -215,7 +225,8 @@ def _receive(receiver: UdpReceiver, decode: Decoder, rotations: _Rotations, stat
 def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publisher, *,
         policy: Policy = "drop-oldest", frame_id: str | None = None,
         replay_packets: Iterable[tuple[float, bytes]] | None = None, realtime: bool = True,
-        drop_beams: int | None = None, on_frame: Callable[[FrameLog], None] | None = None) -> LiveStats:
+        drop_beams: int | None = None, sensor: Sensor | None = None,
+        on_frame: Callable[[FrameLog], None] | None = None) -> LiveStats:
     """Receive, up-sample and publish until the receiver ends (the end of a replay, :meth:`UdpReceiver.stop`)
     or Ctrl-C, or another ``KeyboardInterrupt`` (``interrupted`` in the result; the caller still closes
     ``publisher``). Errors of the decoder, the
@@ -225,7 +236,9 @@ def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publi
         receiver: the bound socket; a replay needs one made with ``end_on_empty=True``.
         decode: :func:`velodyne_decoder` or :func:`ouster_decoder` (any ``packets -> rotations``).
         upsampler: an :class:`~flashsr.infer.Upsampler` (``factor``, ``offset``, ``upsample``); each rotation is
-            up-sampled to its sensor made denser (:meth:`flashsr.sensors.Sensor.high_res`). An empty scan is up-sampled first, as a warm-up.
+            up-sampled to its sensor made denser (:meth:`flashsr.sensors.Sensor.high_res`). An empty scan is
+            up-sampled first, as a warm-up: of ``sensor`` (the stream's, where it is known before the first packet),
+            so a compiled model is compiled for the stream's shape before the receiver starts.
         publisher: where the clouds go; ``frame_id`` is their frame (default: the decoder's ``frame_id``, the ROS
             driver's frame, else the rotation's sensor name).
         policy: ``"drop-oldest"`` or ``"block"`` (:mod:`flashsr.stream`).
@@ -237,7 +250,8 @@ def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publi
             up-sample them back onto the sensor's own layout (a model trained for it at 1/``drop_beams``).
         on_frame: called with each published frame's :class:`FrameLog`.
     """
-    upsampler.upsample(np.zeros((0, 4), np.float32))  # warm-up (an empty scan): the first rotation pays no set-up
+    frames = _RotationUpsampler(upsampler, drop_beams)
+    frames.warm_up(sensor)
     stats, rotations, stop = LiveStats(), _Rotations(), threading.Event()
     capture_times: dict[bytes, float] | None = None if replay_packets is None else {}
     threads = [threading.Thread(target=_receive, args=(receiver, decode, rotations, stats, capture_times),
@@ -259,7 +273,6 @@ def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publi
     for thread in threads:
         thread.start()
     try:
-        frames = _RotationUpsampler(upsampler, drop_beams)
         frame_id = frame_id or getattr(decode, "frame_id", None)
         for result in apply_policy(rotations.frames(), rotations, frames, policy):
             rotation, dense = result.points
