@@ -143,3 +143,30 @@ def test_the_warm_up_runs_on_the_streams_sensor(real_data, tmp_path, monkeypatch
         == 0
     (n, warm), (_, first) = seen[0], seen[1]
     assert n == 0 and warm is not None and warm == first and warm.beams == 128  # hdl32e made 4x denser
+
+
+def test_live_ouster_packets_of_another_sensor_are_a_mistake(real_data, tmp_path):
+    """``stream --udp`` with the metadata of another Ouster: its packets never fit; after the first 100 the stream
+    ends with exit 2 and one line naming the metadata and the sizes, and leaves no MCAP (nothing was published)."""
+    import socket
+
+    from flashsr.live.udp import lidar_port, read_pcap, replay
+
+    pcap, wrong = real_data / "pcap" / "OS-1-128_v2.3.0_1024x10_lb_n3.pcap", real_data / "pcap" / "ouster_example.json"
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "live.mcap"
+    child = subprocess.Popen([sys.executable, "-m", "flashsr.cli", "stream", "--udp", str(port), "--host", "127.0.0.1",
+                              "--sensor", "ouster", "--metadata", str(wrong), "--model", "bilinear_skip", "--mcap",
+                              str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert child.stderr.readline().startswith("stream: receiving ouster packets")  # bound and listening
+        replay(read_pcap(pcap, lidar_port(pcap)), port, realtime=False)
+        _, err = child.communicate(timeout=60)
+    finally:
+        child.kill()
+    assert child.returncode == 2, err
+    assert err == (f"error: --metadata {wrong}: the first 100 packets are of 8448 bytes, none of the 12608 bytes of "
+                   "the metadata's lidar packets (LEGACY profile); is it the metadata of this sensor?\n")
+    assert list(tmp_path.iterdir()) == []

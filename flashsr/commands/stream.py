@@ -183,6 +183,7 @@ def _run(args: argparse.Namespace, stop: stop_signals, threads: int) -> int:
         from flashsr import live
         from flashsr.live.publish import Publisher, PublishError
         from flashsr.live.udp import UdpReceiver, lidar_port
+        from flashsr.sources.ouster import MetadataMismatch
     except ImportError as e:
         raise UsageError(f"flashsr stream needs the sensors extra: pip install 'flashsr[sensors]' ({e})") from None
     if args.pcap is not None:
@@ -255,6 +256,9 @@ def _run(args: argparse.Namespace, stop: stop_signals, threads: int) -> int:
                          drop_beams=args.drop_beams, sensor=known,
                          replay_packets=_looped(args.pcap, port, args.loop) if args.pcap else None,
                          realtime=args.rate == "realtime", on_frame=on_frame)
+    except MetadataMismatch as e:  # the packets are another sensor's: a mistake, and nothing was published
+        publisher.close(keep=False)
+        raise UsageError(f"--metadata {args.metadata or 'beside the capture'}: {first_line(e)}") from None
     except Exception as e:  # noqa: BLE001 - a failed stream is one line; what was published is kept
         raise WorkError(f"stream failed: {first_line(e)}") from e
     finally:

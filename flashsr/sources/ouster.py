@@ -28,6 +28,13 @@ from flashsr.sources.assembly import Assembler
 #: Range the flashsr sensor of a product line keeps, metres: above the datasheet maximum range (OS0 100 m,
 #: OS1 200 m, OS2 400 m) so that no return the sensor reports is blanked by a projection.
 MAX_RANGE_M = {"OS-0": 120.0, "OS-1": 250.0, "OS-2": 450.0}
+#: Packets of other sizes before the first lidar packet after which the metadata is taken to be another sensor's
+#: (an Ouster sends IMU packets at 100 Hz beside 640-2560 lidar packets per second, on their own port).
+MISMATCH_PACKETS = 100
+
+
+class MetadataMismatch(ValueError):
+    """Packets that the metadata does not describe: the metadata of another sensor (or sensor session)."""
 
 
 def _core():
@@ -142,11 +149,20 @@ def decode_packets(packets: Iterable[bytes], metadata: str, *, stats: DecodeStat
     size = fmt.lidar_packet_size
 
     def lidar_packets() -> Iterator:
+        other: dict[int, int] | None = {}  # payload size -> count, until a packet of the lidar size comes
         for data in packets:
             if len(data) == size:
+                other = None
                 packet = core.LidarPacket(fmt)
                 packet.buf[:] = np.frombuffer(data, dtype=np.uint8)
                 yield packet
+            elif other is not None:
+                other[len(data)] = other.get(len(data), 0) + 1
+                if sum(other.values()) >= MISMATCH_PACKETS:
+                    raise MetadataMismatch(
+                        f"the first {MISMATCH_PACKETS} packets are of {', '.join(map(str, sorted(other)))} bytes, "
+                        f"none of the {size} bytes of the metadata's lidar packets ({info.format.udp_profile_lidar} "
+                        "profile); is it the metadata of this sensor?")
 
     yield from _rotations(lidar_packets(), info, layout, stats or DecodeStats(), "the packets")
 
@@ -169,11 +185,12 @@ def _rotations(packets: Iterable, info, sensor: Sensor, stats: DecodeStats, sour
         yield _finish(frame, info, lut, sensor, stats)
     size = core.PacketFormat(info).lidar_packet_size
     if not seen[0]:
-        raise ValueError(f"no Ouster lidar packets of {size} bytes (the metadata's {info.format.udp_profile_lidar} "
-                         f"profile) in {source}; is it the right metadata?")
+        raise MetadataMismatch(f"no Ouster lidar packets of {size} bytes (the metadata's "
+                               f"{info.format.udp_profile_lidar} profile) in {source}; is it the right metadata?")
     if stats.invalid_packets == seen[0]:
-        raise ValueError(f"none of the {seen[0]} Ouster lidar packets of {size} bytes in {source} fits the metadata "
-                         "(init_id, serial number or column ids differ); is it the metadata of this sensor session?")
+        raise MetadataMismatch(f"none of the {seen[0]} Ouster lidar packets of {size} bytes in {source} fits the "
+                               "metadata (init_id, serial number or column ids differ); is it the metadata of this "
+                               "sensor session?")
 
 
 def assemble(packets: Iterable, info, stats: DecodeStats) -> Iterator[list]:
