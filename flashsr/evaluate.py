@@ -419,11 +419,11 @@ def _run(args: argparse.Namespace) -> int:
     scores = score(upsamplers, frames, sensor, protocols, device=args.device, mc_samples=args.mc_samples,
                    voxel_size=args.voxel_size, bins=bins, surface=surface, failed=failed, total=total,
                    batch=batch, workers=args.workers)
-    with undefined_counted():  # a class without pixels is n/a in table.md
-        surface_results = {m: surface[m].result() for m in models}
     n_frames = len({f for _, _, f, _ in scores}) + len(failed)
     if len(failed) == n_frames:
         raise WorkError(f"none of the {n_frames} scan(s) could be scored (listed above); nothing written")
+    with undefined_counted():  # a class without pixels is n/a in table.md
+        surface_results = {m: surface[m].result() for m in models}
     summary = {
         "protocols": list(protocols), "dataset": str(args.data.resolve()), "models": models,
         "commit": git_commit(), "flashsr_version": __version__, "sensor": sensor.to_dict(),
