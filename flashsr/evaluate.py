@@ -38,12 +38,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from flashsr import __version__
+from flashsr import __version__, fleet
 from flashsr.commands._errors import (add_threads, check_at_least, check_columns, check_device, check_input,
                                       check_results_dir, first_line, load_capture, load_sensor, load_upsampler,
                                       model_threads)
 from flashsr.data import find_scans, load_range_image
 from flashsr.errors import UsageError, WorkError
+from flashsr.fleet import scoring
 from flashsr.infer import Upsampler
 from flashsr.io import ScanFileError, write_text_atomic
 from flashsr.models import is_learned
@@ -102,6 +103,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="drop predicted pixels between measured rows whose relative range jump exceeds JUMP (e.g. "
                         "0.5), for every model (the floating-point remedy; default off)")
     add_threads(p)
+    fleet.add_arguments(p)
 
 
 def predict(upsampler: Upsampler, gt: torch.Tensor, mc_samples: int = 0) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -364,6 +366,7 @@ def _run(args: argparse.Namespace) -> int:
     check_at_least("--voxel-size", args.voxel_size, 0, strict=True)
     check_columns(args.columns)
     check_device(args.device)
+    fleet.check_options(args)
     check_results_dir(args.out, RESULT_FILES, args.overwrite)
     bins = dict(args.bins)
     try:
@@ -372,7 +375,8 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(f"--bins: {first_line(e)}") from None
     if is_capture(args.data):  # the capture says its sensor; --sensor only names a Velodyne model it does not say
         capture = load_capture(args.data, sensor=args.sensor)
-        upsamplers, sensor = load_upsamplers(models, args.device, capture.sensor, args.edge_filter)
+        load = partial(load_upsamplers, models, args.device, capture.sensor, args.edge_filter)
+        upsamplers, sensor = load()
         frames, total = capture_frames(capture, sensor, args.limit), None
     else:
         check_input(args.data, folder=True)
@@ -380,7 +384,8 @@ def _run(args: argparse.Namespace) -> int:
         if not files:
             raise UsageError(f"--data {args.data}: no scan files found")
         sensor = load_sensor(args.sensor) if args.sensor else None
-        upsamplers, sensor = load_upsamplers(models, args.device, sensor, args.edge_filter)
+        load = partial(load_upsamplers, models, args.device, sensor, args.edge_filter)
+        upsamplers, sensor = load()
         frames = scan_frames(files, args.data if args.data.is_dir() else args.data.parent, sensor, args.columns)
         total = len(frames)
     if args.mc_samples and not dropout_layers(upsamplers[models[0]].model):
@@ -389,9 +394,13 @@ def _run(args: argparse.Namespace) -> int:
     protocols = PROTOCOLS if args.protocol == "both" else (args.protocol,)
     surface: dict[str, SurfaceStats] = {}
     failed: dict[str, str] = {}
-    scores = score(upsamplers, frames, sensor, protocols, device=args.device, mc_samples=args.mc_samples,
-                   voxel_size=args.voxel_size, bins=bins, surface=surface, failed=failed, total=total,
+    options = dict(device=args.device, mc_samples=args.mc_samples, voxel_size=args.voxel_size, bins=bins,
                    batch=batch, workers=args.workers)
+    if args.ray:  # the same scoring on a Ray cluster's actors (flashsr.fleet, docs/fleet.md)
+        scores = scoring.score(args, load, frames, sensor, protocols, score=score, surface=surface, failed=failed,
+                               **options)
+    else:
+        scores = score(upsamplers, frames, sensor, protocols, surface=surface, failed=failed, total=total, **options)
     n_frames = len({f for _, _, f, _ in scores}) + len(failed)
     if len(failed) == n_frames:
         raise WorkError(f"none of the {n_frames} scan(s) could be scored (listed above); nothing written")

@@ -187,6 +187,25 @@ class SurfaceStats:
                 self._hist[c] = _histogram(np.concatenate(self._values[c]))
                 self._values[c] = []
 
+    def merge(self, other: "SurfaceStats") -> None:
+        """Add the frames pooled in ``other`` (e.g. by another process), as if they had been :meth:`add`-ed here
+        after this one's: the same counts and pixels; each class's error sum is ``other``'s added to this one's."""
+        self.n += other.n
+        self.sum += other.sum
+        self.within += other.within
+        for c in range(len(CLASSES)):
+            if other._hist[c] is not None and self._hist[c] is None:
+                self._hist[c] = _histogram(np.concatenate(self._values[c] or [np.zeros(0, np.float32)]))
+                self._values[c] = []
+            if self._hist[c] is not None:
+                self._hist[c] += (other._hist[c] if other._hist[c] is not None
+                                  else _histogram(np.concatenate(other._values[c] or [np.zeros(0, np.float32)])))
+                continue
+            self._values[c] += other._values[c]
+            if self.n[c] > self.exact_limit:
+                self._hist[c] = _histogram(np.concatenate(self._values[c]))
+                self._values[c] = []
+
     def result(self) -> dict[str, dict[str, float]]:
         """``{class: {"n", "fraction", "median_abs_m", "mean_abs_m", "within_1pct", "median_exact"}}``;
         a class without pixels has NaN statistics (with an :class:`UndefinedMetricWarning`)."""

@@ -26,7 +26,9 @@ import numpy as np
 
 from tqdm import tqdm
 
+from flashsr import fleet
 from flashsr.batch import BatchReport, WriteError, find_inputs, plan_outputs, upsample_files
+from flashsr.fleet import upsample as fleet_upsample
 from flashsr.commands._errors import (UsageError, WorkError, add_amp, add_output_policy, add_threads, apply_amp,
                                       apply_output_policy, check_at_least, check_columns, check_device,
                                       check_out_dir, first_line, load_capture, load_sensor, load_upsampler,
@@ -82,6 +84,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "as ouster-ros does; default unorganised, as velodyne_pointcloud")
     p.add_argument("--out-topic", default=None, help="ROS bag input: topic of the up-sampled clouds (default "
                                                      "<topic>_upsampled, <namespace>/flashsr/points for packets)")
+    fleet.add_arguments(p)
 
 
 _KINDS = {"scans": "scan files", "capture": "sensor captures", "bag": "ROS bags"}
@@ -110,6 +113,10 @@ def run(args: argparse.Namespace) -> int:
     kind = kinds.pop()
     if args.organized and kind != "bag":
         raise UsageError("--organized applies to ROS bag inputs only (their PointCloud2 output)")
+    fleet.check_options(args)
+    if args.ray and kind == "bag":
+        raise UsageError("--ray spreads scan files and captures over a cluster; a ROS bag is one output written in "
+                         "order: up-sample bags without --ray (docs/fleet.md)")
     with model_threads(args):
         return _run_scans(args) if kind == "scans" else (_run_captures if kind == "capture" else _run_bags)(args,
                                                                                                             pairs)
@@ -151,6 +158,8 @@ def _load(args: argparse.Namespace, sensor: "Sensor | None") -> Upsampler:
 
 def _run_scans(args: argparse.Namespace) -> int:
     _check_options(args)
+    if args.ray:  # the same per-scan work on a Ray cluster's actors (flashsr.fleet, docs/fleet.md)
+        return _finish(args, *fleet_upsample.upsample_scans(args, _load))
     check_out_dir(Path(args.out))
     sensor = load_sensor(args.sensor) if args.sensor else None
     try:
@@ -168,6 +177,11 @@ def _run_scans(args: argparse.Namespace) -> int:
         except WriteError as e:
             todo = len(pairs) - len(e.report.skipped)
             raise WorkError(f"{e}; stopped there, {len(e.report.written)} of {todo} scan(s) written") from None
+    return _finish(args, pairs, report)
+
+
+def _finish(args: argparse.Namespace, pairs: list, report: BatchReport) -> int:
+    """Print the counts of a scan run and return its exit code (0), or raise its :func:`_failure`."""
     print(f"written {len(report.written)}, skipped {len(report.skipped)} existing, failed {len(report.failed)} "
           f"(in {Path(args.out)})")
     if report.failed:
@@ -211,9 +225,11 @@ def _run_captures(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> i
                          "collide")
     upsampler = _load(args, None)
     targets = [_target(upsampler, c.sensor, args) for c, _ in captures]
+    upsample_capture = (fleet_upsample.upsample_captures(args, captures, targets, _load, upsampler) if args.ray
+                        else lambda *rest: _upsample_capture(upsampler, *rest))
     written = skipped = partial = 0
     for (capture, folder), target in zip(captures, targets):
-        done, skips = _upsample_capture(upsampler, capture, folder, target, args, written)
+        done, skips = upsample_capture(capture, folder, target, args, written)
         written, skipped, partial = written + done, skipped + skips, partial + (capture.partial_dropped or 0)
         print(f"{capture.path}: {capture.sensor.name}, {capture.rotations_total} complete rotation(s), "
               f"{capture.partial_dropped} partial one(s) dropped, up-sampled onto {target.name} "
