@@ -178,11 +178,12 @@ def run_chunks(ray: Any, args: argparse.Namespace, chunks: Sequence[Any], make: 
     rows = [{"index": i, "chunk": pickle.dumps(c)} for i, c in enumerate(chunks)]
     if not rows:
         return
-    dataset = ray.data.from_items(rows, override_num_blocks=min(len(rows), 4 * args.actors)).map_batches(
-        _actor_class(make), batch_size=1, compute=ray.data.ActorPoolStrategy(size=args.actors),
+    actors = min(args.actors, len(rows))
+    dataset = ray.data.from_items(rows, override_num_blocks=min(len(rows), 4 * actors)).map_batches(
+        _actor_class(make), batch_size=1, compute=ray.data.ActorPoolStrategy(size=actors),
         num_cpus=args.cpus_per_actor, num_gpus=args.gpus_per_actor or None)
     start, failed, rss = time.perf_counter(), 0, 0.0
-    with tqdm(total=sum(sizes), unit=unit, desc=f"ray x{args.actors}", disable=None) as bar:
+    with tqdm(total=sum(sizes), unit=unit, desc=f"ray x{actors}", disable=None) as bar:
         for row in dataset.iter_rows():
             value = pickle.loads(row["value"]) if not row["error"] else None
             result = Result(int(row["index"]), value, row["error"] or None, float(row["rss"]))
@@ -192,7 +193,7 @@ def run_chunks(ray: Any, args: argparse.Namespace, chunks: Sequence[Any], make: 
             bar.set_postfix(failed=failed, refresh=False)
             yield result
     seconds = time.perf_counter() - start
-    print(f"ray: {sum(sizes)} {unit}(s) in {seconds:.1f} s ({sum(sizes) / seconds:.2f} {unit}/s) on {args.actors} "
+    print(f"ray: {sum(sizes)} {unit}(s) in {seconds:.1f} s ({sum(sizes) / seconds:.2f} {unit}/s) on {actors} "
           f"actor(s), peak memory per actor {rss:.0f} MiB, {failed} failed", file=sys.stderr)
 
 
