@@ -1,7 +1,7 @@
 # flashsr developer entry points. Each target creates .venv on first use.
 PYTHON ?= python3
 TORCH  ?= torch==2.13.0
-EXTRAS := export,viz,fast,sensors,downstream,test
+EXTRAS := export,viz,fast,sensors,downstream,ray,test
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
