@@ -18,6 +18,7 @@ protocols since it only uses valid ground-truth pixels: ``summary.json`` ``"surf
 Every argument is checked before any model runs (exit 2). A scan that cannot be read, or whose points do not fit
 the sensor's field of view (a scan of another sensor, :func:`flashsr.projection.check_sensor_fit`), is listed on
 stdout and in ``summary.json`` ``"failed"``, the others are scored and written, and the command exits 1.
+``--ray`` scores the frames on a Ray cluster's actors, into the same files (:mod:`flashsr.fleet.scoring`).
 """
 from __future__ import annotations
 

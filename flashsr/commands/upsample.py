@@ -15,7 +15,8 @@ disk full, a read-only folder), 2 refused before writing anything (an output wou
 a model or ``--drop-beams`` that does not fit, a capture with another sensor's metadata, or every scan to do
 refused on reading: unreadable or not a scan of the run), 130 interrupted. Outputs are written atomically, so a
 rerun resumes: finished outputs are kept and skipped (``--overwrite`` redoes them, never over an input), and the
-temporary files a killed run left beside them are removed.
+temporary files a killed run left beside them are removed. ``--ray`` runs the same work on a Ray cluster
+(scan files, also by URI, and captures; :mod:`flashsr.fleet`, docs/fleet.md).
 """
 import argparse
 import re
