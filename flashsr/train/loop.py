@@ -331,12 +331,60 @@ def train(cfg: Config, resume: bool = False) -> dict[str, Any]:
         distributed.cleanup()
 
 
+@dataclasses.dataclass
+class _Run:
+    """One training run as its steps share it: what :func:`_setup` built, and its progress (``step``, ``best``
+    validation MAE in metres, ``last_val`` metrics, ``epochs_done``; ``elapsed`` s of a resumed run, ``t0`` the
+    ``perf_counter`` time the run's clock counts from)."""
+
+    cfg: Config
+    info: DistInfo
+    out: Path
+    raw: nn.Module  # the model itself: its weights are validated and saved
+    model: nn.Module  # raw, compiled and/or DDP-wrapped: what the training steps call
+    opt: torch.optim.Optimizer
+    scaler: torch.amp.GradScaler
+    autocast: contextlib.AbstractContextManager
+    train_loader: DataLoader
+    val_loader: DataLoader
+    sampler: DistributedSampler
+    sensor: Sensor
+    meta: dict[str, Any]  # the checkpoints' metadata, less the epoch's own
+    halt: str | None  # FLASHSR_TEST_HALT_AT (:func:`_test_halt`)
+    max_steps: float = math.inf
+    log: MetricsLog | None = None  # rank 0 only
+    start_epoch: int = 0
+    epochs_done: int = 0
+    step: int = 0
+    best: float = math.inf
+    elapsed: float = 0.0
+    t0: float = 0.0
+    last_val: dict[str, float] = dataclasses.field(default_factory=dict)
+
+
 def _train(cfg: Config, resume: bool, info: DistInfo) -> dict[str, Any]:
-    t, main, dev = cfg.train, info.is_main, info.device
-    if (n_train := planned_train_frames(cfg.data)) is not None:  # every rank: refused together, before any write
-        check_batch(cfg.data, n_train, info.world)
-    out = check_out_dir(cfg, resume) if main else Path(t.out_dir)
-    torch.manual_seed(t.seed)
+    """:func:`train` on the process group ``info``: set up, the baseline, the epochs, the final checks."""
+    run = _setup(cfg, resume, info)
+    if cfg.train.val_baseline and not resume:
+        _validate_baseline(run)
+    run.t0 = time.perf_counter() - run.elapsed
+    run.epochs_done = run.start_epoch
+    for epoch in range(run.start_epoch, cfg.train.epochs):
+        if run.step >= run.max_steps:
+            break
+        _train_epoch(run, epoch)
+        _end_epoch(run, epoch + 1)
+    distributed.sync_buffers(run.raw, info)
+    distributed.write_rank_hash(run.raw, info)
+    if run.log is not None:
+        run.log.close()
+    return {"out_dir": str(run.out), "epoch": run.epochs_done, "step": run.step, "best_mae": run.best,
+            "last_val": run.last_val}
+
+
+def _new_model(cfg: Config) -> nn.Module:
+    """``cfg.model`` built (:func:`create_model`); :class:`TrainingError` for a model that cannot be built or has
+    nothing to train."""
     try:
         model = create_model(cfg.model.name, **cfg.model.kwargs)
     except (KeyError, TypeError, ValueError) as e:
@@ -344,117 +392,157 @@ def _train(cfg: Config, resume: bool, info: DistInfo) -> dict[str, Any]:
         raise TrainingError(f"model {cfg.model.name!r} with kwargs {cfg.model.kwargs}: {reason}") from None
     if not getattr(model, "learned", True) or not any(p.requires_grad for p in model.parameters()):
         raise TrainingError(f"model {cfg.model.name!r} has no parameters to train")
+    return model
+
+
+def _precision(amp: str, dev: torch.device, main: bool
+               ) -> tuple[contextlib.AbstractContextManager, torch.amp.GradScaler]:
+    """The autocast context and gradient scaler of ``train.amp`` on ``dev`` (``fp16`` needs CUDA: float32
+    elsewhere, with a warning on rank 0)."""
+    used = amp if dev.type == "cuda" or amp == "bf16" else "none"  # bf16 autocast uses AMX/AVX-512 on CPUs
+    if used != amp and main:
+        warnings.warn(f"train.amp={amp!r} needs CUDA; training in float32 on {dev}")
+    autocast = torch.autocast(dev.type, dtype=torch.bfloat16 if used == "bf16" else torch.float16,
+                              enabled=used != "none")
+    return autocast, torch.amp.GradScaler(dev.type, enabled=used == "fp16")
+
+
+def _setup(cfg: Config, resume: bool, info: DistInfo) -> _Run:
+    """Refuse a run that must not start (every rank together, before any write), then build the model, data,
+    optimiser and precision, restore a resumed run, open the metrics log and announce the run (rank 0)."""
+    t, main, dev = cfg.train, info.is_main, info.device
+    if (n_train := planned_train_frames(cfg.data)) is not None:  # every rank: refused together, before any write
+        check_batch(cfg.data, n_train, info.world)
+    out = check_out_dir(cfg, resume) if main else Path(t.out_dir)
+    torch.manual_seed(t.seed)
+    raw = _new_model(cfg)
     if main:
-        check_free_space(out, checkpoint_bytes(model, t.keep_last_n))
+        check_free_space(out, checkpoint_bytes(raw, t.keep_last_n))
         write_text_atomic(out / "config.yaml", dump_config(cfg))
     train_loader, val_loader, sampler = build_data(cfg, out, info)
-    sensor, steps_per_epoch = get_sensor(cfg.data.sensor), len(train_loader)
-    raw = model.to(dev)
+    raw = raw.to(dev)
     opt = torch.optim.AdamW(param_groups(raw, cfg.optim.weight_decay), lr=cfg.optim.lr, betas=cfg.optim.betas,
                             eps=cfg.optim.eps)
-    amp = t.amp if dev.type == "cuda" or t.amp == "bf16" else "none"  # bf16 autocast uses AMX/AVX-512 on CPUs
-    if amp != t.amp and main:
-        warnings.warn(f"train.amp={t.amp!r} needs CUDA; training in float32 on {dev}")
-    autocast = torch.autocast(dev.type, dtype=torch.bfloat16 if amp == "bf16" else torch.float16,
-                              enabled=amp != "none")
-    scaler = torch.amp.GradScaler(dev.type, enabled=amp == "fp16")
-    if t.compile:
-        model = torch.compile(model)
+    autocast, scaler = _precision(t.amp, dev, main)
+    model = torch.compile(raw) if t.compile else raw
     if info.world > 1:
         model = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
-
-    start_epoch, step, best, elapsed, last_val = 0, 0, math.inf, 0.0, {}
-    torch.manual_seed(t.seed + info.rank)
-    if resume:
-        raw.load_state_dict(factory.strip_prefixes(load_file(str(out / f"last{ckpt.WEIGHTS}"))))
-        state = ckpt.load_state(out / f"last{ckpt.STATE}")
-        opt.load_state_dict(state["optimizer"])
-        scaler.load_state_dict(state["scaler"])
-        ckpt.set_rng_state(state["rng"][info.rank % len(state["rng"])])
-        start_epoch, step, best, elapsed = state["epoch"], state["step"], state["best_mae"], state["elapsed"]
-    max_steps = min(t.max_steps or math.inf, t.epochs * steps_per_epoch)
-    log = MetricsLog(out, t.tensorboard, step if resume else None) if main else None
-    if main:
-        n_params = sum(p.numel() for p in raw.parameters())
-        print(f"train {cfg.model.name} ({n_params:,} parameters) on {dev} x{info.world}: "
-              f"{len(train_loader.dataset)} train / {len(val_loader.dataset.dataset)} val frames, "
-              f"{steps_per_epoch} steps per epoch, epochs {start_epoch + 1}-{t.epochs}, out {out}", flush=True)
-
-    if t.val_baseline and not resume:
-        baseline = validate(create_model(t.val_baseline, upscale=cfg.data.factor, encoding=cfg.data.encoding), val_loader, sensor,
-                            cfg.data.factor, info, autocast, cfg.data.encoding)
-        if main:
-            log.write({"step": 0, "epoch": 0, "baseline": t.val_baseline,
-                       **{f"baseline_{k}": v for k, v in baseline.items()}})
-            print(f"baseline {t.val_baseline}: val MAE {baseline['mae']:.4f} m", flush=True)
-    halt = os.environ.get("FLASHSR_TEST_HALT_AT")
-    t0 = time.perf_counter() - elapsed
+    sensor = get_sensor(cfg.data.sensor)
     meta = {"model": cfg.model.name, "model_kwargs": cfg.model.kwargs, "sensor": sensor.to_dict(),
             "factor": cfg.data.factor, "range_window": cfg.data.range_window, "encoding": cfg.data.encoding,
             "flashsr_version": flashsr.__version__}
-    epochs_done = start_epoch
-    for epoch in range(start_epoch, t.epochs):
-        if step >= max_steps:
-            break
-        sampler.set_epoch(epoch)
-        train_loader.dataset.set_epoch(epoch)
-        running, count = torch.zeros((), device=dev), 0
-        bar = tqdm(train_loader, desc=f"epoch {epoch + 1}/{t.epochs}", disable=not main, leave=False,
-                   dynamic_ncols=True, mininterval=1.0)
-        for i, (low, high) in enumerate(bar):
-            lr = learning_rate(cfg.schedule, cfg.optim.lr, epoch + i / steps_per_epoch, t.epochs)
-            for group in opt.param_groups:
-                group["lr"] = lr
-            low, high = low.to(dev, non_blocking=True), high.to(dev, non_blocking=True)
-            with autocast:
-                pred = model(low)
-            if pred.shape != high.shape:
-                raise TrainingError(f"model {cfg.model.name!r} maps {tuple(low.shape)} to {tuple(pred.shape)}, "
-                                    f"targets are {tuple(high.shape)}: check data.factor against its upscale")
-            loss = loss_fn(pred.float(), high, t.loss, t.mask_empty, cfg.data.encoding)
-            if not torch.isfinite(loss):
-                kept = f"last good checkpoint: {out}/last{ckpt.WEIGHTS} (epoch {epoch})" if epoch else \
-                    "no checkpoint was written yet"
-                raise TrainingError(f"loss is {loss.item()} at step {step + 1} (epoch {epoch + 1}): training "
-                                    f"diverged and stopped; {kept}. Try a lower optim.lr or set train.grad_clip")
-            opt.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            if t.grad_clip is not None:
-                scaler.unscale_(opt)
-                nn.utils.clip_grad_norm_(raw.parameters(), t.grad_clip)
-            scaler.step(opt)
-            scaler.update()
-            step += 1
-            running, count = running + loss.detach(), count + 1
-            if step % t.log_every == 0 or step >= max_steps or i + 1 == steps_per_epoch:
-                mean_loss = distributed.all_sum(running, info).item() / (count * info.world)
-                running, count = torch.zeros((), device=dev), 0
-                bar.set_postfix(loss=f"{mean_loss:.4f}", lr=f"{lr:.2e}", refresh=False)
-                if main:
-                    log.write({"step": step, "epoch": epoch + (i + 1) / steps_per_epoch, "loss": mean_loss,
-                               "lr": lr, "time": time.perf_counter() - t0})
-            _test_halt(halt, step)
-            if step >= max_steps:
-                break
-        bar.close()
-
-        epochs_done, val = epoch + 1, {}
-        if t.val_every and (epochs_done % t.val_every == 0 or step >= max_steps):
-            distributed.sync_buffers(raw, info)
-            val = last_val = validate(raw, val_loader, sensor, cfg.data.factor, info, autocast, cfg.data.encoding)
-            if main:
-                log.write({"step": step, "epoch": epochs_done, **{f"val_{k}": v for k, v in val.items()},
-                           "time": time.perf_counter() - t0})
-                tqdm.write(f"epoch {epochs_done}: step {step}, val MAE {val['mae']:.4f} m")
-        improved = bool(val) and val["mae"] < best
-        best = val["mae"] if improved else best
-        rng = distributed.all_gather_objects(ckpt.rng_state(), info)  # each rank resumes its own streams
-        if main:
-            save_epoch(out, raw, meta | {"epoch": epochs_done, "step": step, "val_mae": val.get("mae")}, {
-                "optimizer": opt.state_dict(), "scaler": scaler.state_dict(), "rng": rng, "epoch": epochs_done,
-                "step": step, "best_mae": best, "elapsed": time.perf_counter() - t0}, improved, t.keep_last_n)
-    distributed.sync_buffers(raw, info)
-    distributed.write_rank_hash(raw, info)
+    run = _Run(cfg, info, out, raw, model, opt, scaler, autocast, train_loader, val_loader, sampler, sensor, meta,
+               halt=os.environ.get("FLASHSR_TEST_HALT_AT"))
+    torch.manual_seed(t.seed + info.rank)
+    if resume:
+        _restore(run)
+    run.max_steps = min(t.max_steps or math.inf, t.epochs * len(train_loader))
     if main:
-        log.close()
-    return {"out_dir": str(out), "epoch": epochs_done, "step": step, "best_mae": best, "last_val": last_val}
+        run.log = MetricsLog(out, t.tensorboard, run.step if resume else None)
+        n_params = sum(p.numel() for p in raw.parameters())
+        print(f"train {cfg.model.name} ({n_params:,} parameters) on {dev} x{info.world}: "
+              f"{len(train_loader.dataset)} train / {len(val_loader.dataset.dataset)} val frames, "
+              f"{len(train_loader)} steps per epoch, epochs {run.start_epoch + 1}-{t.epochs}, out {out}", flush=True)
+    return run
+
+
+def _restore(run: _Run) -> None:
+    """Load the last finished epoch of ``run.out``: weights, optimiser, scaler, this rank's RNG streams and the
+    progress (epoch, step, best MAE, elapsed time)."""
+    run.raw.load_state_dict(factory.strip_prefixes(load_file(str(run.out / f"last{ckpt.WEIGHTS}"))))
+    state = ckpt.load_state(run.out / f"last{ckpt.STATE}")
+    run.opt.load_state_dict(state["optimizer"])
+    run.scaler.load_state_dict(state["scaler"])
+    ckpt.set_rng_state(state["rng"][run.info.rank % len(state["rng"])])
+    run.start_epoch, run.step, run.best, run.elapsed = state["epoch"], state["step"], state["best_mae"], \
+        state["elapsed"]
+
+
+def _validate_baseline(run: _Run) -> None:
+    """Score the parameter-free ``train.val_baseline`` on the validation frames; logged at step 0 (rank 0)."""
+    cfg = run.cfg
+    name, d = cfg.train.val_baseline, cfg.data
+    baseline = validate(create_model(name, upscale=d.factor, encoding=d.encoding), run.val_loader, run.sensor,
+                        d.factor, run.info, run.autocast, d.encoding)
+    if run.info.is_main:
+        run.log.write({"step": 0, "epoch": 0, "baseline": name, **{f"baseline_{k}": v for k, v in baseline.items()}})
+        print(f"baseline {name}: val MAE {baseline['mae']:.4f} m", flush=True)
+
+
+def _train_epoch(run: _Run, epoch: int) -> None:
+    """The steps of epoch ``epoch`` (0-based), up to ``max_steps``; the loss, averaged over the steps since the last
+    record and over the ranks, is logged every ``train.log_every`` steps, at the last step and at the epoch's
+    end."""
+    cfg, t, dev = run.cfg, run.cfg.train, run.info.device
+    steps_per_epoch = len(run.train_loader)
+    run.sampler.set_epoch(epoch)
+    run.train_loader.dataset.set_epoch(epoch)
+    running, count = torch.zeros((), device=dev), 0
+    bar = tqdm(run.train_loader, desc=f"epoch {epoch + 1}/{t.epochs}", disable=not run.info.is_main, leave=False,
+               dynamic_ncols=True, mininterval=1.0)
+    for i, (low, high) in enumerate(bar):
+        lr = learning_rate(cfg.schedule, cfg.optim.lr, epoch + i / steps_per_epoch, t.epochs)
+        loss = _step(run, epoch, lr, low, high)
+        run.step += 1
+        running, count = running + loss.detach(), count + 1
+        if run.step % t.log_every == 0 or run.step >= run.max_steps or i + 1 == steps_per_epoch:
+            mean_loss = distributed.all_sum(running, run.info).item() / (count * run.info.world)
+            running, count = torch.zeros((), device=dev), 0
+            bar.set_postfix(loss=f"{mean_loss:.4f}", lr=f"{lr:.2e}", refresh=False)
+            if run.log is not None:
+                run.log.write({"step": run.step, "epoch": epoch + (i + 1) / steps_per_epoch, "loss": mean_loss,
+                               "lr": lr, "time": time.perf_counter() - run.t0})
+        _test_halt(run.halt, run.step)
+        if run.step >= run.max_steps:
+            break
+    bar.close()
+
+
+def _step(run: _Run, epoch: int, lr: float, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    """One optimiser step at learning rate ``lr`` on a batch, input ``low`` ``(B, 1, h, W)`` and target ``high``
+    ``(B, 1, H, W)`` (network space); returns its loss. :class:`TrainingError`, nothing stepped, for a model whose
+    output is not the target's shape or a non-finite loss."""
+    t, dev, out = run.cfg.train, run.info.device, run.out
+    for group in run.opt.param_groups:
+        group["lr"] = lr
+    low, high = low.to(dev, non_blocking=True), high.to(dev, non_blocking=True)
+    with run.autocast:
+        pred = run.model(low)
+    if pred.shape != high.shape:
+        raise TrainingError(f"model {run.cfg.model.name!r} maps {tuple(low.shape)} to {tuple(pred.shape)}, "
+                            f"targets are {tuple(high.shape)}: check data.factor against its upscale")
+    loss = loss_fn(pred.float(), high, t.loss, t.mask_empty, run.cfg.data.encoding)
+    if not torch.isfinite(loss):
+        kept = f"last good checkpoint: {out}/last{ckpt.WEIGHTS} (epoch {epoch})" if epoch else \
+            "no checkpoint was written yet"
+        raise TrainingError(f"loss is {loss.item()} at step {run.step + 1} (epoch {epoch + 1}): training "
+                            f"diverged and stopped; {kept}. Try a lower optim.lr or set train.grad_clip")
+    run.opt.zero_grad(set_to_none=True)
+    run.scaler.scale(loss).backward()
+    if t.grad_clip is not None:
+        run.scaler.unscale_(run.opt)
+        nn.utils.clip_grad_norm_(run.raw.parameters(), t.grad_clip)
+    run.scaler.step(run.opt)
+    run.scaler.update()
+    return loss
+
+
+def _end_epoch(run: _Run, epochs_done: int) -> None:
+    """After ``epochs_done`` epochs: validate (every ``train.val_every`` epochs and at ``max_steps``), keep the best
+    MAE and save the checkpoints with every rank's RNG streams (rank 0 writes)."""
+    t, info, d = run.cfg.train, run.info, run.cfg.data
+    run.epochs_done, val = epochs_done, {}
+    if t.val_every and (epochs_done % t.val_every == 0 or run.step >= run.max_steps):
+        distributed.sync_buffers(run.raw, info)
+        val = run.last_val = validate(run.raw, run.val_loader, run.sensor, d.factor, info, run.autocast, d.encoding)
+        if run.log is not None:
+            run.log.write({"step": run.step, "epoch": epochs_done, **{f"val_{k}": v for k, v in val.items()},
+                           "time": time.perf_counter() - run.t0})
+            tqdm.write(f"epoch {epochs_done}: step {run.step}, val MAE {val['mae']:.4f} m")
+    improved = bool(val) and val["mae"] < run.best
+    run.best = val["mae"] if improved else run.best
+    rng = distributed.all_gather_objects(ckpt.rng_state(), info)  # each rank resumes its own streams
+    if info.is_main:
+        save_epoch(run.out, run.raw, run.meta | {"epoch": epochs_done, "step": run.step, "val_mae": val.get("mae")}, {
+            "optimizer": run.opt.state_dict(), "scaler": run.scaler.state_dict(), "rng": rng, "epoch": epochs_done,
+            "step": run.step, "best_mae": run.best, "elapsed": time.perf_counter() - run.t0}, improved, t.keep_last_n)
