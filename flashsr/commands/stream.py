@@ -20,13 +20,22 @@ from __future__ import annotations
 import argparse
 import itertools
 import sys
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from types import ModuleType
+from typing import TYPE_CHECKING, Iterator
 
 from flashsr.commands._errors import (UsageError, WorkError, add_amp, add_output_policy, add_threads, apply_amp,
                                       apply_output_policy, check_at_least, check_device, check_not_input,
                                       first_line, load_upsampler, model_threads)
 from flashsr.errors import interrupted_exit_code, stop_signals
+
+if TYPE_CHECKING:
+    from flashsr.infer import Upsampler
+    from flashsr.live import Decoder, LiveStats
+    from flashsr.live.publish import Publisher
+    from flashsr.live.udp import UdpReceiver
+    from flashsr.sensors import Sensor
 
 VELODYNE_PORT, OUSTER_PORT = 2368, 7502
 #: The model's threads by default: one. On 2 cores, torch's default of one per core competes with the receive
@@ -166,7 +175,41 @@ def _looped(pcap: str, port: int, loops: int) -> Iterator[tuple[float, bytes]]:
         shift += last - first + (interval or 0.0)
 
 
+@dataclass
+class _Stream:
+    """A stream set up by :func:`_run`, ready to start: the sensor family (``"velodyne"`` or ``"ouster"``), its
+    decoder, the model's name and up-sampler, the bound receiver, the open publisher (serving Foxglove at
+    ``foxglove_at``, when given) and, for a replay, the capture's lidar port."""
+
+    family: str
+    decode: Decoder
+    name: str
+    upsampler: Upsampler
+    receiver: UdpReceiver
+    publisher: Publisher
+    foxglove_at: tuple[str, int] | None
+    pcap_port: int | None
+
+
 def _run(args: argparse.Namespace, stop: stop_signals, threads: int) -> int:
+    """Check the options, set the stream up (refusals are :class:`UsageError`, before streaming), stream it,
+    print its summary; the exit code (0, or 128 + the stopping signal)."""
+    foxglove_at = _check_options(args)
+    live = _live()
+    port = _pcap_port(args.pcap) if args.pcap is not None else None
+    family, model = _family(args)
+    decode = live.ouster_decoder(_metadata(args)) if family == "ouster" else live.velodyne_decoder(model)
+    name, upsampler = _load_model(args, _known_sensor(args, family, model))
+    stream = _Stream(family, decode, name, upsampler, *_open(args, family, foxglove_at), foxglove_at, port)
+    print(_banner(args, stream, threads), file=sys.stderr)
+    stats = _stream(args, stream, stop)
+    print(f"stream: {stats.summary()}" + (f"; wrote {args.mcap}" if args.mcap else ""))
+    return interrupted_exit_code(stats.interrupt) if stats.interrupted else 0
+
+
+def _check_options(args: argparse.Namespace) -> tuple[str, int] | None:
+    """Refuse (:class:`UsageError`) options that do not go together or are out of range, an ``--mcap`` that must
+    not be written and an unavailable ``--device``; the Foxglove ``(host, port)``, None without ``--foxglove``."""
     if args.mcap is None and args.foxglove is None:
         raise UsageError("nowhere to publish: give --foxglove [HOST:]PORT and/or --mcap OUT")
     if args.pcap is None and (args.rate != "realtime" or args.loop != 1):
@@ -178,40 +221,60 @@ def _run(args: argparse.Namespace, stop: stop_signals, threads: int) -> int:
     if args.udp is not None and not 0 <= args.udp <= 65535:
         raise UsageError(f"--udp {args.udp}: a UDP port is 0-65535 (0: any free port)")
     check_device(args.device)
-    foxglove_at = _endpoint(args.foxglove) if args.foxglove is not None else None
+    return _endpoint(args.foxglove) if args.foxglove is not None else None
+
+
+def _live() -> ModuleType:
+    """:mod:`flashsr.live`, its receiver and publisher importable; :class:`UsageError` naming the extra to install
+    when their dependencies are missing."""
     try:
         from flashsr import live
-        from flashsr.live.publish import Publisher, PublishError
-        from flashsr.live.udp import UdpReceiver, lidar_port
+        from flashsr.live import publish, udp  # noqa: F401 - the modules that need the extra's packages
     except ImportError as e:
         raise UsageError(f"flashsr stream needs the sensors extra: pip install 'flashsr[sensors]' ({e})") from None
-    if args.pcap is not None:
-        from flashsr.sources import check_pcap
+    return live
 
-        try:
-            check_pcap(args.pcap)
-            port = lidar_port(args.pcap)
-        except ValueError as e:
-            raise UsageError(f"--pcap {first_line(e)}") from None
-    family, model = _family(args)
-    decode = live.ouster_decoder(_metadata(args)) if family == "ouster" else live.velodyne_decoder(model)
-    known = None  # the stream's sensor, where it is known before the first packet
-    if args.pcap is not None:  # the packets' model (or --sensor) and the metadata are checked before streaming
+
+def _pcap_port(pcap: str) -> int:
+    """The UDP port of the lidar packets in the capture ``pcap``; :class:`UsageError` for one that cannot be
+    read."""
+    from flashsr.live.udp import lidar_port
+    from flashsr.sources import check_pcap
+
+    try:
+        check_pcap(pcap)
+        return lidar_port(pcap)
+    except ValueError as e:
+        raise UsageError(f"--pcap {first_line(e)}") from None
+
+
+def _known_sensor(args: argparse.Namespace, family: str, model: str | None) -> Sensor | None:
+    """The stream's sensor where it is known before the first packet: a capture's (its packets' model or
+    ``--sensor``, and the metadata, checked here), an Ouster's metadata, a Velodyne ``model`` that names one;
+    else None."""
+    if args.pcap is not None:
         from flashsr.sources import open_capture
 
         try:
-            known = open_capture(args.pcap, sensor=model, metadata=args.metadata).sensor
+            return open_capture(args.pcap, sensor=model, metadata=args.metadata).sensor
         except ValueError as e:
             raise UsageError(f"--pcap {first_line(e)}") from None
-    elif family == "ouster":
+    if family == "ouster":
         from flashsr.sources.ouster import sensor_from_ouster_metadata
 
-        known = sensor_from_ouster_metadata(_metadata(args))
-    elif model is not None:
+        return sensor_from_ouster_metadata(_metadata(args))
+    if model is not None:
         from flashsr.sensors import get_sensor
         from flashsr.sources.velodyne import MODELS
 
-        known = get_sensor(MODELS[model].sensor) if MODELS[model].sensor else None
+        return get_sensor(MODELS[model].sensor) if MODELS[model].sensor else None
+    return None
+
+
+def _load_model(args: argparse.Namespace, known: Sensor | None) -> tuple[str, Upsampler]:
+    """The model's name and its up-sampler on ``--device``, with the output and precision options applied and
+    compiled with ``--compile``: ``--model``, else the shipped model for the ``known`` sensor, else bilinear_skip.
+    :class:`UsageError` for a ``--drop-beams`` that is not the model's factor."""
     from flashsr.infer import model_for
 
     name = args.model or (model_for(known, drop_beams=args.drop_beams) if known else "bilinear_skip")
@@ -223,6 +286,16 @@ def _run(args: argparse.Namespace, stop: stop_signals, threads: int) -> int:
     apply_amp(upsampler, args)
     if args.compile:
         upsampler.compile()  # compiles in live.run's warm-up, before the receiver starts
+    return name, upsampler
+
+
+def _open(args: argparse.Namespace, family: str, foxglove_at: tuple[str, int] | None
+          ) -> tuple[UdpReceiver, Publisher]:
+    """The bound receiver (a replay's on a free loopback port, else ``--udp`` or the family's port on ``--host``)
+    and the open publisher; :class:`UsageError`, nothing left open, where either cannot be opened."""
+    from flashsr.live.publish import Publisher
+    from flashsr.live.udp import UdpReceiver
+
     default_port = OUSTER_PORT if family == "ouster" else VELODYNE_PORT
     try:
         if args.pcap is not None:
@@ -232,33 +305,45 @@ def _run(args: argparse.Namespace, stop: stop_signals, threads: int) -> int:
     except ValueError as e:
         raise UsageError(first_line(e)) from None
     try:
-        publisher = Publisher(mcap=args.mcap, foxglove_at=foxglove_at, sparse=args.sparse)
+        return receiver, Publisher(mcap=args.mcap, foxglove_at=foxglove_at, sparse=args.sparse)
     except ValueError as e:
         receiver.close()
         raise UsageError(first_line(e)) from None
+
+
+def _banner(args: argparse.Namespace, stream: _Stream, threads: int) -> str:
+    """The line announcing the stream: its source, model (threads, precision) and outputs."""
+    upsampler, foxglove_at = stream.upsampler, stream.foxglove_at
     precision = ("bf16" if upsampler.device.type == "cpu" else "fp16") if upsampler.amp else "float32"
     loops = "" if args.loop == 1 else f", {args.loop or 'endless'} loops"
-    source = (f"replaying {args.pcap} ({args.rate}{loops}) via UDP 127.0.0.1:{receiver.port}" if args.pcap
-              else f"receiving {family} packets on UDP {args.host}:{receiver.port}")
-    sinks = ([f"Foxglove ws://{foxglove_at[0]}:{publisher.port}"] if foxglove_at else []) + (
+    source = (f"replaying {args.pcap} ({args.rate}{loops}) via UDP 127.0.0.1:{stream.receiver.port}" if args.pcap
+              else f"receiving {stream.family} packets on UDP {args.host}:{stream.receiver.port}")
+    sinks = ([f"Foxglove ws://{foxglove_at[0]}:{stream.publisher.port}"] if foxglove_at else []) + (
         [f"MCAP {args.mcap}"] if args.mcap else [])
-    print(f"stream: {source}; model {name} ({threads} thread{'s' * (threads > 1)}, {precision}); publishing to "
-          f"{', '.join(sinks)}; Ctrl-C (or SIGTERM) to stop", file=sys.stderr)
+    return (f"stream: {source}; model {stream.name} ({threads} thread{'s' * (threads > 1)}, {precision}); "
+            f"publishing to {', '.join(sinks)}; Ctrl-C (or SIGTERM) to stop")
+
+
+def _stream(args: argparse.Namespace, stream: _Stream, stop: stop_signals) -> LiveStats:
+    """Stream until the replay ends or a stop signal (:func:`flashsr.live.run`), then close the publisher (a
+    signal then waits until the MCAP file is finished and in place) and the receiver. :class:`WorkError` for a
+    stream or an MCAP file that failed (what was published is kept)."""
+    from flashsr import live
+    from flashsr.live.publish import PublishError
+
     on_frame = (lambda frame: print(frame.line(), file=sys.stderr)) if args.verbose else None
     try:
-        stats = live.run(receiver, decode, upsampler, publisher, policy=args.policy, frame_id=args.frame_id,
-                         drop_beams=args.drop_beams,
-                         replay_packets=_looped(args.pcap, port, args.loop) if args.pcap else None,
-                         realtime=args.rate == "realtime", on_frame=on_frame)
+        return live.run(stream.receiver, stream.decode, stream.upsampler, stream.publisher, policy=args.policy,
+                        frame_id=args.frame_id, drop_beams=args.drop_beams,
+                        replay_packets=_looped(args.pcap, stream.pcap_port, args.loop) if args.pcap else None,
+                        realtime=args.rate == "realtime", on_frame=on_frame)
     except Exception as e:  # noqa: BLE001 - a failed stream is one line; what was published is kept
         raise WorkError(f"stream failed: {first_line(e)}") from e
     finally:
         with stop.held():  # a signal now waits until the MCAP file is finished and in place
             try:
-                publisher.close()
+                stream.publisher.close()
             except PublishError as e:  # a file-system failure at the end: the MCAP file could not be finished
                 raise WorkError(f"stream failed: {first_line(e)}") from e
             finally:
-                receiver.close()
-    print(f"stream: {stats.summary()}" + (f"; wrote {args.mcap}" if args.mcap else ""))
-    return interrupted_exit_code(stats.interrupt) if stats.interrupted else 0
+                stream.receiver.close()
