@@ -30,7 +30,7 @@ from flashsr.live.udp import Packet, UdpReceiver, replay
 from flashsr.sensors import Sensor
 from flashsr.sources import DecodeStats, Rotation
 from flashsr.sources.driver_fields import DenseCloud, dense_fields
-from flashsr.stream import Policy, apply_policy
+from flashsr.stream import Policy, StreamResult, apply_policy
 
 #: ``decode(packets, stats) -> complete rotations``: a packet decoder of :mod:`flashsr.sources` over received
 #: datagrams, counting rotations, and the rotations and packets it dropped by cause, in ``stats``.
@@ -218,14 +218,15 @@ def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publi
         drop_beams: int | None = None, on_frame: Callable[[FrameLog], None] | None = None) -> LiveStats:
     """Receive, up-sample and publish until the receiver ends (the end of a replay, :meth:`UdpReceiver.stop`)
     or Ctrl-C, or another ``KeyboardInterrupt`` (``interrupted`` in the result; the caller still closes
-    ``publisher``). Errors of the decoder, the
-    replay or the up-sampler are raised here once the threads have stopped.
+    ``publisher``). Errors of the decoder, the replay or the up-sampler are raised here once the threads have
+    stopped.
 
     Args:
         receiver: the bound socket; a replay needs one made with ``end_on_empty=True``.
         decode: :func:`velodyne_decoder` or :func:`ouster_decoder` (any ``packets -> rotations``).
         upsampler: an :class:`~flashsr.infer.Upsampler` (``factor``, ``offset``, ``upsample``); each rotation is
-            up-sampled to its sensor made denser (:meth:`flashsr.sensors.Sensor.high_res`). An empty scan is up-sampled first, as a warm-up.
+            up-sampled to its sensor made denser (:meth:`flashsr.sensors.Sensor.high_res`). An empty scan is
+            up-sampled first, as a warm-up.
         publisher: where the clouds go; ``frame_id`` is their frame (default: the decoder's ``frame_id``, the ROS
             driver's frame, else the rotation's sensor name).
         policy: ``"drop-oldest"`` or ``"block"`` (:mod:`flashsr.stream`).
@@ -239,38 +240,16 @@ def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publi
     """
     upsampler.upsample(np.zeros((0, 4), np.float32))  # warm-up (an empty scan): the first rotation pays no set-up
     stats, rotations, stop = LiveStats(), _Rotations(), threading.Event()
-    capture_times: dict[bytes, float] | None = None if replay_packets is None else {}
-    threads = [threading.Thread(target=_receive, args=(receiver, decode, rotations, stats, capture_times),
-                                name="flashsr-receive", daemon=True)]
-    replay_error: list[Exception] = []
-    if replay_packets is not None:
-        def recorded() -> Iterator[tuple[float, bytes]]:
-            for stamp, data in replay_packets:
-                capture_times[data] = stamp
-                yield stamp, data
-
-        def send() -> None:
-            try:
-                stats.packets_sent = replay(recorded(), receiver.port, realtime=realtime,
-                                            received_bytes=lambda: receiver.received_bytes, stop=stop)
-            except Exception as e:  # noqa: BLE001 - raised in the calling thread once the stream has ended
-                replay_error.append(e)
-        threads.append(threading.Thread(target=send, name="flashsr-replay", daemon=True))
+    sender = None if replay_packets is None else _Replay(replay_packets, receiver, realtime, stats, stop)
+    threads = [threading.Thread(target=_receive, name="flashsr-receive", daemon=True,
+                                args=(receiver, decode, rotations, stats, sender.capture_times if sender else None))]
+    if sender is not None:
+        threads.append(threading.Thread(target=sender.send, name="flashsr-replay", daemon=True))
     for thread in threads:
         thread.start()
     try:
-        frames = _RotationUpsampler(upsampler, drop_beams)
-        frame_id = frame_id or getattr(decode, "frame_id", None)
-        for result in apply_policy(rotations.frames(), rotations, frames, policy):
-            rotation, dense = result.points
-            publisher.publish(dense, rotation.points, frame_id or rotation.sensor.name, rotation.stamp_s)
-            latency = time.monotonic() - rotations.time(result.frame_id)
-            stats.upsampled += 1
-            stats.dropped += result.dropped_before
-            stats.latencies_s.append(latency)
-            if on_frame is not None:
-                on_frame(FrameLog(result.frame_id, rotation.stamp_s, len(rotation.points), len(dense.points),
-                                  result.dropped_before, result.compute_s, latency))
+        results = apply_policy(rotations.frames(), rotations, _RotationUpsampler(upsampler, drop_beams), policy)
+        _publish(results, rotations, publisher, frame_id or getattr(decode, "frame_id", None), stats, on_frame)
     except KeyboardInterrupt as e:  # Ctrl-C, or a stop signal under flashsr.errors.stop_signals
         stats.interrupt = e
     finally:
@@ -278,6 +257,50 @@ def run(receiver: UdpReceiver, decode: Decoder, upsampler: Any, publisher: Publi
         receiver.stop()
         for thread in threads:
             thread.join()
-    if replay_error:
-        raise replay_error[0]
+    if sender is not None and sender.error is not None:
+        raise sender.error
     return stats
+
+
+@dataclass
+class _Replay:
+    """The sender of a replay (:func:`run`'s ``replay_packets``, ``(capture time s, payload)``) to ``receiver``'s
+    port, run in its own thread by :meth:`send`; it records each payload's capture time in ``capture_times`` (for
+    :func:`_receive`), the packets sent in ``stats.packets_sent``, and keeps its error for the calling thread."""
+
+    packets: Iterable[tuple[float, bytes]]
+    receiver: UdpReceiver
+    realtime: bool
+    stats: LiveStats
+    stop: threading.Event
+    capture_times: dict[bytes, float] = field(default_factory=dict)
+    error: Exception | None = None
+
+    def _recorded(self) -> Iterator[tuple[float, bytes]]:
+        for stamp, data in self.packets:
+            self.capture_times[data] = stamp
+            yield stamp, data
+
+    def send(self) -> None:
+        """Replay the packets (:func:`~flashsr.live.udp.replay`) until they end or ``stop`` is set."""
+        try:
+            self.stats.packets_sent = replay(self._recorded(), self.receiver.port, realtime=self.realtime,
+                                             received_bytes=lambda: self.receiver.received_bytes, stop=self.stop)
+        except Exception as e:  # noqa: BLE001 - raised in the calling thread once the stream has ended
+            self.error = e
+
+
+def _publish(results: Iterable[StreamResult], rotations: _Rotations, publisher: Publisher, frame_id: str | None,
+             stats: LiveStats, on_frame: Callable[[FrameLog], None] | None) -> None:
+    """Publish each up-sampled rotation of ``results`` (in ``frame_id``, else its sensor's name) with its input
+    points, counting it, the rotations dropped before it and its latency (from its arrival) in ``stats``."""
+    for result in results:
+        rotation, dense = result.points
+        publisher.publish(dense, rotation.points, frame_id or rotation.sensor.name, rotation.stamp_s)
+        latency = time.monotonic() - rotations.time(result.frame_id)
+        stats.upsampled += 1
+        stats.dropped += result.dropped_before
+        stats.latencies_s.append(latency)
+        if on_frame is not None:
+            on_frame(FrameLog(result.frame_id, rotation.stamp_s, len(rotation.points), len(dense.points),
+                              result.dropped_before, result.compute_s, latency))
