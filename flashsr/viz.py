@@ -13,6 +13,8 @@ import numpy as np
 from flashsr.io import atomic_write
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
     from flashsr.sensors import Sensor
 
 # Anchor colours of a perceptual "turbo"-like map, near (dark blue) to far (dark red).
@@ -79,12 +81,36 @@ def comparison_figure(path: "str | Path", gt_m: np.ndarray, panels: list[Panel],
     ``sensor``, a last row shows top-down views (x forward, within ``bev_m`` metres) of the ground-truth and
     predicted clouds, coloured by height.
     """
-    import matplotlib
     from matplotlib.figure import Figure
 
-    from flashsr.projection import unproject
-
     gt = np.asarray(gt_m, dtype=np.float32)
+    rows, clouds = _figure_rows(gt, panels, factor, offset, error_max_m)
+    h, w = gt.shape
+    image_h = 2 * h / w * 12  # inches per range image at 12 inches wide, each beam row drawn twice as tall
+    bev = sensor is not None
+    fig = Figure(figsize=(12, len(rows) * (image_h + 0.35) + (12 / len(clouds) + 0.4 if bev else 0)),
+                 layout="constrained")
+    grid = fig.add_gridspec(len(rows) + bev, len(clouds),
+                            height_ratios=[image_h + 0.35] * len(rows) + ([12 / len(clouds)] if bev else []))
+    for i, (label, image, kind) in enumerate(rows):
+        _draw_image(fig.add_subplot(grid[i, :]), label, image, kind, max_range, error_max_m, row0_bottom)
+    if bev:
+        for j, (label, image) in enumerate(clouds):
+            _draw_bev(fig.add_subplot(grid[len(rows), j]), label, image, sensor, bev_m)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    buf = io.BytesIO()
+    fig.savefig(buf, format=Path(path).suffix.lstrip(".").lower() or "png", dpi=150)
+    with atomic_write(path, overwrite=overwrite) as f:
+        f.write(buf.getvalue())
+    return Path(path)
+
+
+def _figure_rows(gt: np.ndarray, panels: list[Panel], factor: int, offset: int, error_max_m: float
+                 ) -> tuple[list[tuple[str, np.ndarray, str]], list[tuple[str, np.ndarray]]]:
+    """The rows of :func:`comparison_figure`, ``(title, (H, W) image, kind)`` with kind ``"range"`` (metres),
+    ``"error"`` or ``"std"`` (metres, NaN where not defined), and its clouds, ``(name, (H, W) metres)``: the
+    ground truth ``gt``, then each panel's prediction."""
     low = np.zeros_like(gt)
     low[offset::factor] = gt[offset::factor]
     rows: list[tuple[str, np.ndarray, str]] = [
@@ -97,40 +123,36 @@ def comparison_figure(path: "str | Path", gt_m: np.ndarray, panels: list[Panel],
         rows += [(panel.title, pred, "range"), (f"{name}: |error|, 0-{error_max_m:g} m", error, "error")]
         if panel.std_m is not None:
             rows.append((f"{name}: MC-dropout std, 0-1 m", np.where(pred > 0, panel.std_m, np.nan), "std"))
-    clouds = [("ground truth", gt)] + [(name, np.asarray(p.range_m)) for name, p in zip(names, panels)]
-    h, w = gt.shape
-    image_h = 2 * h / w * 12  # inches per range image at 12 inches wide, each beam row drawn twice as tall
-    bev = sensor is not None
-    fig = Figure(figsize=(12, len(rows) * (image_h + 0.35) + (12 / len(clouds) + 0.4 if bev else 0)),
-                 layout="constrained")
-    grid = fig.add_gridspec(len(rows) + bev, len(clouds),
-                            height_ratios=[image_h + 0.35] * len(rows) + ([12 / len(clouds)] if bev else []))
-    for i, (label, image, kind) in enumerate(rows):
-        ax = fig.add_subplot(grid[i, :])
-        if kind == "range":
-            ax.imshow(colorize(image, max_range, row0_bottom), aspect=2, interpolation="nearest")
-        else:  # NaN (no return on either side) drawn black
-            cmap = matplotlib.colormaps["magma" if kind == "error" else "viridis"].with_extremes(bad="black")
-            ax.imshow(image[::-1] if row0_bottom else image, cmap=cmap, vmin=0,
-                      vmax=error_max_m if kind == "error" else 1.0, aspect=2, interpolation="nearest")
-        ax.set_title(label, fontsize=9, loc="left")
-        ax.set_axis_off()
-    if bev:
-        for j, (label, image) in enumerate(clouds):
-            xyz = unproject(image, sensor)
-            near = (np.abs(xyz[:, 0]) < bev_m) & (np.abs(xyz[:, 1]) < bev_m)
-            ax = fig.add_subplot(grid[len(rows), j])
-            ax.scatter(-xyz[near, 1], xyz[near, 0], c=xyz[near, 2], s=0.4, cmap="turbo", vmin=-2.5, vmax=1.5,
-                       linewidths=0, rasterized=True)
-            ax.set_xlim(-bev_m, bev_m)
-            ax.set_ylim(-bev_m, bev_m)
-            ax.set_aspect("equal")
-            ax.set_title(f"{label}: {int(near.sum()):,} points", fontsize=9)
-            ax.tick_params(labelsize=7)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    buf = io.BytesIO()
-    fig.savefig(buf, format=Path(path).suffix.lstrip(".").lower() or "png", dpi=150)
-    with atomic_write(path, overwrite=overwrite) as f:
-        f.write(buf.getvalue())
-    return Path(path)
+    return rows, [("ground truth", gt)] + [(name, np.asarray(p.range_m)) for name, p in zip(names, panels)]
+
+
+def _draw_image(ax: "Axes", label: str, image: np.ndarray, kind: str, max_range: float, error_max_m: float,
+                row0_bottom: bool) -> None:
+    """One row of :func:`_figure_rows` on ``ax``: a range image in :func:`colorize`'s map, an error (0 to
+    ``error_max_m`` m) or a std (0 to 1 m) in its own map, NaN black; the top beam at the top."""
+    import matplotlib
+
+    if kind == "range":
+        ax.imshow(colorize(image, max_range, row0_bottom), aspect=2, interpolation="nearest")
+    else:  # NaN (no return on either side) drawn black
+        cmap = matplotlib.colormaps["magma" if kind == "error" else "viridis"].with_extremes(bad="black")
+        ax.imshow(image[::-1] if row0_bottom else image, cmap=cmap, vmin=0,
+                  vmax=error_max_m if kind == "error" else 1.0, aspect=2, interpolation="nearest")
+    ax.set_title(label, fontsize=9, loc="left")
+    ax.set_axis_off()
+
+
+def _draw_bev(ax: "Axes", label: str, image: np.ndarray, sensor: "Sensor", bev_m: float) -> None:
+    """The top-down view on ``ax`` of the cloud of the ``(H, W)`` metres ``image`` on ``sensor``: x forward, within
+    ``bev_m`` metres, coloured by height, titled with its number of points."""
+    from flashsr.projection import unproject
+
+    xyz = unproject(image, sensor)
+    near = (np.abs(xyz[:, 0]) < bev_m) & (np.abs(xyz[:, 1]) < bev_m)
+    ax.scatter(-xyz[near, 1], xyz[near, 0], c=xyz[near, 2], s=0.4, cmap="turbo", vmin=-2.5, vmax=1.5,
+               linewidths=0, rasterized=True)
+    ax.set_xlim(-bev_m, bev_m)
+    ax.set_ylim(-bev_m, bev_m)
+    ax.set_aspect("equal")
+    ax.set_title(f"{label}: {int(near.sum()):,} points", fontsize=9)
+    ax.tick_params(labelsize=7)
