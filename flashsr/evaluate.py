@@ -33,10 +33,11 @@ import itertools
 import subprocess
 import sys
 from collections import deque
-from concurrent.futures import Future
+from concurrent.futures import Executor, Future
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 import torch
@@ -312,59 +313,96 @@ def score(upsamplers: dict[str, Upsampler], frames: Iterable[Frame], sensor: Sen
     surface class (:mod:`flashsr.surface`; once per frame, whatever the protocols). A scan that cannot be read,
     or that is another sensor's (:func:`flashsr.projection.check_sensor_fit`), raises; with ``failed`` it is
     recorded there (``{name: reason}``), announced on stdout, and the evaluation goes on."""
-    scores: list[tuple[str, str, str, dict[str, float]]] = []
-    pending: list[tuple[str, torch.Tensor]] = []
-    queued: deque[tuple[str, str, str, Future]] = deque()  # metrics in flight, in the order of the scores
+    with worker_pool(workers) as pool:
+        ahead = lookahead(pool, workers)
+        scoring = _Scoring(upsamplers, sensor, protocols, mc_samples, dict(voxel_size=voxel_size, bins=bins),
+                           surface, pool, batch, ahead * len(upsamplers) * len(protocols))
+        loaded = prefetch(pool, _load, frames, ahead)
+        for (frame, _), image in tqdm(loaded, desc="evaluate", unit="frame", total=total, disable=None):
+            gt = _ground_truth(frame, image, device, failed)
+            if gt is not None:
+                scoring.add(frame, gt)
+        scoring.finish()
+    return scoring.scores
 
-    def collect(keep: int) -> None:
-        while len(queued) > keep:
-            name, protocol, frame, future = queued.popleft()
-            try:
-                scores.append((name, protocol, frame, future.result()))
-            except ValueError as e:  # a NaN prediction: the model is broken, not the scan
-                raise WorkError(f"{frame}, model {name}: {first_line(e)}") from e
 
-    def flush() -> None:
-        gts = torch.stack([gt for _, gt in pending])
+def _ground_truth(frame: str, image: Future, device: str, failed: dict[str, str] | None) -> torch.Tensor | None:
+    """The loaded ``(H, W)`` metres ground truth of ``frame`` on ``device``; None for a scan that could not be read
+    or does not fit the sensor when ``failed`` records it (announced on stdout), which it raises otherwise."""
+    try:
+        return torch.from_numpy(image.result()).to(device)
+    except (ScanFileError, OSError) as e:
+        if failed is None:
+            raise
+        failed[frame] = first_line(e)
+        tqdm.write(f"skipped {failed[frame]}")
+        return None
+
+
+@dataclass
+class _Scoring:
+    """The scores of :func:`score` as they are made: the frames waiting for their batch of ``batch`` (``pending``,
+    name and ground truth), the metrics in flight in ``pool`` (``queued``, in the order of the scores; up to
+    ``keep`` left there after a batch) and the scores collected (``scores``)."""
+
+    upsamplers: dict[str, Upsampler]
+    sensor: Sensor
+    protocols: tuple[str, ...]
+    mc_samples: int
+    metric_kwargs: dict[str, Any]  # voxel_size, bins of evaluate_frame
+    surface: dict[str, SurfaceStats] | None
+    pool: Executor
+    batch: int
+    keep: int
+    scores: list[tuple[str, str, str, dict[str, float]]] = field(default_factory=list)
+    pending: list[tuple[str, torch.Tensor]] = field(default_factory=list)
+    queued: deque[tuple[str, str, str, Future]] = field(default_factory=deque)
+
+    def add(self, frame: str, gt: torch.Tensor) -> None:
+        """Queue a frame's ground truth; a batch runs when full, and before a frame of another shape."""
+        if self.pending and gt.shape != self.pending[0][1].shape:
+            self.flush()
+        self.pending.append((frame, gt))
+        if len(self.pending) == self.batch:
+            self.flush()
+
+    def finish(self) -> None:
+        """Run the last, incomplete batch and collect every score."""
+        if self.pending:
+            self.flush()
+        self.collect(0)
+
+    def flush(self) -> None:
+        """Run every model on the pending frames (one batch), queue their metrics per protocol, pool their
+        surface classes, then collect the metrics beyond ``keep``."""
+        gts = torch.stack([gt for _, gt in self.pending])
         # MC dropout for the first model and every learned one; parameter-free baselines are deterministic
-        preds = {name: predict(up, gts, mc_samples if i == 0 or is_learned(up.model) else 0)[0]
-                 for i, (name, up) in enumerate(upsamplers.items())}
-        for k, (frame, gt) in enumerate(pending):
+        preds = {name: predict(up, gts, self.mc_samples if i == 0 or is_learned(up.model) else 0)[0]
+                 for i, (name, up) in enumerate(self.upsamplers.items())}
+        for k, (frame, gt) in enumerate(self.pending):
             classes = {}  # (factor, offset) -> surface classes of this frame, shared by models that keep the same rows
-            for name, up in upsamplers.items():
+            for name, up in self.upsamplers.items():
                 pred = preds[name][k]
-                for protocol in protocols:
-                    queued.append((name, protocol, frame, pool.submit(
-                        _frame_metrics, pred, gt, sensor, protocol, up.factor, voxel_size=voxel_size, bins=bins)))
-                if surface is not None:
+                for protocol in self.protocols:
+                    self.queued.append((name, protocol, frame, self.pool.submit(
+                        _frame_metrics, pred, gt, self.sensor, protocol, up.factor, **self.metric_kwargs)))
+                if self.surface is not None:
                     rows = (up.factor, up.offset)
                     if rows not in classes:
                         classes[rows] = surface_classes(gt, *rows)
-                    surface.setdefault(name, SurfaceStats()).add(pred, gt, *rows, classes=classes[rows])
-        pending.clear()
-        collect(ahead * len(upsamplers) * len(protocols))
+                    self.surface.setdefault(name, SurfaceStats()).add(pred, gt, *rows, classes=classes[rows])
+        self.pending.clear()
+        self.collect(self.keep)
 
-    with worker_pool(workers) as pool:
-        ahead = lookahead(pool, workers)
-        loaded = prefetch(pool, _load, frames, ahead)
-        for (frame, _), image in tqdm(loaded, desc="evaluate", unit="frame", total=total, disable=None):
+    def collect(self, keep: int) -> None:
+        """Move the queued metrics into ``scores`` until ``keep`` are left in flight; :class:`WorkError` for a NaN
+        prediction (the model is broken, not the scan)."""
+        while len(self.queued) > keep:
+            name, protocol, frame, future = self.queued.popleft()
             try:
-                gt = torch.from_numpy(image.result()).to(device)
-            except (ScanFileError, OSError) as e:
-                if failed is None:
-                    raise
-                failed[frame] = first_line(e)
-                tqdm.write(f"skipped {failed[frame]}")
-                continue
-            if pending and gt.shape != pending[0][1].shape:
-                flush()
-            pending.append((frame, gt))
-            if len(pending) == batch:
-                flush()
-        if pending:
-            flush()
-        collect(0)
-    return scores
+                self.scores.append((name, protocol, frame, future.result()))
+            except ValueError as e:  # a NaN prediction: the model is broken, not the scan
+                raise WorkError(f"{frame}, model {name}: {first_line(e)}") from e
 
 
 def _models_and_frames(args: argparse.Namespace, models: list[str]
