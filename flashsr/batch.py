@@ -19,11 +19,11 @@ from __future__ import annotations
 
 import os
 from collections import Counter, deque
-from concurrent.futures import Future
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from functools import partial
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -161,49 +161,75 @@ def upsample_files(upsampler: Upsampler, pairs: Sequence[Pair], *, batch: int = 
     remove_stale_temps((dst for _, dst in pairs), on_message)
     geometry = dict(sensor=sensor, factor=upsampler.factor, offset=upsampler.offset)
     progress = on_progress or (lambda n: None)
-
-    def fail(path: Path, reason: str) -> None:
-        report.failed.append((path, reason))
-        on_message(f"skipped {reason}")
-
-    writes: deque[tuple[Path, Future]] = deque()
-
-    def collect(keep: int) -> None:
-        while len(writes) > keep:
-            dst, future = writes.popleft()
-            try:
-                report.written.append(future.result())
-            except OSError as e:
-                raise WriteError(dst, e, report) from None
-            progress(1)
-
-    def run(chunk: list[tuple[Path, np.ndarray, np.ndarray]]) -> None:
-        pred = upsampler.predict(np.stack([image for *_, image in chunk]), mc_samples=mc_samples,
-                                 max_rel_std=max_rel_std, sensor=sensor)
-        for i, (dst, points, _) in enumerate(chunk):
-            std = pred.std[i] if with_std else None
-            writes.append((dst, pool.submit(_write, dst, points, pred.range[i], pred.confidence[i], std,
-                                            overwrite=overwrite, **geometry)))
-        chunk.clear()
-        collect(ahead)
-
     with worker_pool(workers) as pool:
         ahead = lookahead(pool, workers)
+        batches = _Batches(upsampler, dict(mc_samples=mc_samples, max_rel_std=max_rel_std, sensor=sensor), with_std,
+                           partial(_write, overwrite=overwrite, **geometry), pool, batch, ahead, report, progress)
         read = partial(_read, columns=columns, drop_beams=drop_beams, **geometry)
-        chunk: list[tuple[Path, np.ndarray, np.ndarray]] = []
         for (src, dst), (_, future) in zip(pairs, prefetch(pool, read, [src for src, _ in pairs], ahead)):
             try:
                 points, image, messages = future.result()
             except (ScanFileError, OSError) as e:
-                fail(src, str(e))
+                report.failed.append((src, str(e)))
+                on_message(f"skipped {e}")
                 progress(1)
                 continue
             for message in messages:
                 on_message(f"warning: {message}")
-            chunk.append((dst, points, image))
-            if len(chunk) == batch:
-                run(chunk)
-        if chunk:
-            run(chunk)
-        collect(0)
+            batches.add(dst, points, image)
+        batches.finish()
     return report
+
+
+@dataclass
+class _Batches:
+    """The inputs of :func:`upsample_files` between reading and writing: the ``chunk`` of read inputs waiting for
+    their forward pass (``batch`` at a time: :meth:`Upsampler.predict` with ``predict``'s arguments, the std kept
+    with ``with_std``), then the ``write`` of each output in flight in ``pool`` (``writes``, up to ``ahead`` left
+    there after a chunk), collected in order into ``report``, each counted by ``progress(1)``."""
+
+    upsampler: Upsampler
+    predict: dict[str, Any]  # mc_samples, max_rel_std, sensor
+    with_std: bool
+    write: Callable[..., Path]  # _write with the geometry and overwrite
+    pool: Executor
+    batch: int
+    ahead: int
+    report: BatchReport
+    progress: Callable[[int], None]
+    chunk: list[tuple[Path, np.ndarray, np.ndarray]] = field(default_factory=list)
+    writes: deque[tuple[Path, Future]] = field(default_factory=deque)
+
+    def add(self, dst: Path, points: np.ndarray, image: np.ndarray) -> None:
+        """Queue an input, its points ``(N, C)`` and low-res range image ``(h, W)`` metres, for output ``dst``; the
+        chunk runs when full."""
+        self.chunk.append((dst, points, image))
+        if len(self.chunk) == self.batch:
+            self.run()
+
+    def run(self) -> None:
+        """Up-sample the chunk in one forward pass and submit its writes; collect the writes beyond ``ahead``."""
+        pred = self.upsampler.predict(np.stack([image for *_, image in self.chunk]), **self.predict)
+        for i, (dst, points, _) in enumerate(self.chunk):
+            std = pred.std[i] if self.with_std else None
+            written = self.pool.submit(self.write, dst, points, pred.range[i], pred.confidence[i], std)
+            self.writes.append((dst, written))
+        self.chunk.clear()
+        self.collect(self.ahead)
+
+    def finish(self) -> None:
+        """Run the last, incomplete chunk and wait for every write."""
+        if self.chunk:
+            self.run()
+        self.collect(0)
+
+    def collect(self, keep: int) -> None:
+        """Record finished writes in order until ``keep`` are left in flight; :class:`WriteError` for one that
+        failed (the outputs written before it are kept)."""
+        while len(self.writes) > keep:
+            dst, future = self.writes.popleft()
+            try:
+                self.report.written.append(future.result())
+            except OSError as e:
+                raise WriteError(dst, e, self.report) from None
+            self.progress(1)
