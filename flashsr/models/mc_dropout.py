@@ -90,24 +90,31 @@ def mc_predict(
         with torch.random.fork_rng(devices=devices, enabled=seed is not None):
             if seed is not None:
                 torch.manual_seed(seed)
-            front = deterministic_features(model, x, active)
-            n, mean, m2 = 0, 0.0, 0.0
-            for start in range(0, samples, batch):
-                k = min(batch, samples - start)
-                if front is None:
-                    y = model(repeat_batch(x, k))
-                else:
-                    y = model.forward_head(*(repeat_batch(t, k) for t in front))
-                y = (transform(y) if transform else y).unflatten(0, (k, x.shape[0]))
-                # Chan et al. pairwise update of the running mean and sum of squared deviations (exact for n=0).
-                y_mean = y.mean(0)
-                delta = y_mean - mean
-                mean = mean + delta * (k / (n + k))
-                m2 = m2 + (y - y_mean).square().sum(0) + delta.square() * (n * k / (n + k))
-                n += k
+            return _moments(model, x, deterministic_features(model, x, active), samples, batch, transform)
     finally:
         for m, training in states:
             m.training = training
+
+
+def _moments(model: nn.Module, x: Tensor, front: tuple[Any, ...] | None, samples: int, batch: int,
+             transform: Callable[[Tensor], Tensor] | None) -> tuple[Tensor, Tensor]:
+    """:func:`mc_predict`'s ``(mean, std)`` ``(B, 1, H', W')`` over ``samples`` passes of ``model`` on ``x``
+    ``(B, 1, H, W)``, ``batch`` per forward: whole passes, or only ``forward_head`` on ``front`` (the output of
+    ``forward_features``) when given; the running statistics are kept, not the samples."""
+    n, mean, m2 = 0, 0.0, 0.0
+    for start in range(0, samples, batch):
+        k = min(batch, samples - start)
+        if front is None:
+            y = model(repeat_batch(x, k))
+        else:
+            y = model.forward_head(*(repeat_batch(t, k) for t in front))
+        y = (transform(y) if transform else y).unflatten(0, (k, x.shape[0]))
+        # Chan et al. pairwise update of the running mean and sum of squared deviations (exact for n=0).
+        y_mean = y.mean(0)
+        delta = y_mean - mean
+        mean = mean + delta * (k / (n + k))
+        m2 = m2 + (y - y_mean).square().sum(0) + delta.square() * (n * k / (n + k))
+        n += k
     return mean, (m2 / n).sqrt()
 
 
