@@ -1,7 +1,7 @@
 """Score the shipped per-sensor models on real scans of their own sensor, against every interpolation baseline.
 
 - Ouster OS1-128 (32 -> 128 rows) and OS1-64 (16 -> 64 rows): the complete rotations of the real captures in
-  ``shared/data/real/pcap`` (destaggered range images from ouster-sdk: full-resolution ground truth), rows
+  ``shared/data/real/pcap`` (the points projected on the rows of their rings: full-resolution ground truth), rows
   ``0::4`` kept and predicted back, ``flashsr evaluate`` with the TULIP protocol (:mod:`score_models`).
 - VLP-16 (16 real lasers -> a virtual 64-beam sensor): there is no 64-beam ground truth. The check is one of
   self-consistency: of each real VLP-16 scan keep the 8 lasers ``0::2`` (4 deg apart, twice the spacing the model
@@ -38,7 +38,7 @@ from flashsr.models.interpolate import BASELINES  # noqa: E402
 from flashsr.models.pretrained import CATALOGUE  # noqa: E402
 from flashsr.projection import project  # noqa: E402
 from flashsr.sensors import get_sensor  # noqa: E402
-from flashsr.sources import open_capture  # noqa: E402
+from flashsr.sources import open_capture, rotation_image  # noqa: E402
 
 REAL = real_data_root()
 OUSTER = {  # shipped model -> (its sensor, the real capture of that sensor)
@@ -54,7 +54,7 @@ def ouster_table(model: str, sensor: str, capture: str) -> tuple[str, dict]:
     rotations = list(open_capture(REAL / capture))
     with tempfile.TemporaryDirectory() as tmp:
         for rot in rotations:
-            np.save(Path(tmp) / f"frame{rot.index:03d}.npy", rot.image)
+            np.save(Path(tmp) / f"frame{rot.index:03d}.npy", rotation_image(rot))
         summary = evaluate([model, *BASELINES], Path(tmp), ["--sensor", sensor])
     table = {m: {k: res["tulip"]["mean"][k] for k in HEAD} for m, res in summary["results"].items()}
     return f"real {sensor} ({len(rotations)} frame{'s' * (len(rotations) > 1)}, {Path(capture).name})", table

@@ -3,8 +3,8 @@
 ``flashsr evaluate --model NAME|CKPT [--compare M2 M3 ...] --data DIR --out DIR [--protocol tulip|valid|both]``
 
 Each scan under ``--data`` (:func:`flashsr.data.find_scans`), or each complete rotation of a capture (``.pcap``,
-on the capture's own sensor; Ouster: its destaggered image), is projected with the sensor (ground truth, metres),
-rows ``0::factor`` are the model's input (network space ``log1p(r/80)``), and the raw prediction (metres, before
+on the capture's own sensor, on the rows of its rings: Ouster too, not the destaggered image), is projected with
+the sensor (ground truth, metres), rows ``0::factor`` are the model's input (network space ``log1p(r/80)``), and the raw prediction (metres, before
 any clipping or copy-back, which the protocol does) is scored by :func:`flashsr.metrics.evaluate_frame`.
 ``--protocol both`` (the default) scores every prediction under both protocols, so the model runs once.
 
@@ -280,7 +280,9 @@ def scan_frames(files: list[Path], root: Path, sensor: Sensor, columns: int | No
 
 
 def capture_frames(capture: Capture, sensor: Sensor, limit: int | None = None) -> Iterator[Frame]:
-    """The complete rotations of a capture (decoded as they are scored), the first ``limit`` of them."""
+    """The complete rotations of a capture (decoded as they are scored), the first ``limit`` of them, each its
+    points projected on the rows of their rings (:func:`flashsr.sources.rotation_image`): the image ``flashsr
+    upsample`` and ``stream`` project from the same rotation."""
     for rot in itertools.islice(capture, limit):
         yield rotation_name(capture.path, rot), partial(rotation_image, rot, sensor)
 

@@ -99,20 +99,32 @@ MAX_OFF_ROWS = 0.5
 
 
 def check_scan(points: np.ndarray, sensor: Sensor, factor: int, offset: int, drop_beams: int | None,
-               where: "str | Path") -> None:
+               where: "str | Path", rows: np.ndarray | None = None) -> None:
     """Refuse (:class:`~flashsr.io.ScanFileError` naming ``where``) a scan that does not fit the run: another
     sensor's (:func:`~flashsr.projection.check_sensor_fit`: the high-res ``sensor`` with ``drop_beams``, else its
     low-res rows), or, without ``drop_beams``, a full-resolution scan of ``sensor`` (over :data:`MAX_OFF_ROWS` of
     its points on the rows the model predicts: up-sampling it would add points where lasers measured).
-    :meth:`Upsampler.upsample_batch`, ``flashsr upsample`` and ``flashsr stream`` all check this way."""
+    :meth:`Upsampler.upsample_batch`, ``flashsr upsample`` and ``flashsr stream`` all check this way.
+
+    ``rows``: the points' rows on the scan's own sensor (:func:`low_res_input`); a scan that comes with them says
+    which lasers measured it, so the full-resolution test is not guessed from elevations: it fails when rows
+    reach past the scan sensor's beams."""
     check_sensor_fit(points, sensor if drop_beams else sensor.low_res(factor, offset), where)
-    if not drop_beams and len(points):
-        rows = point_rows(points, sensor)
-        off = float(np.mean((rows >= 0) & (rows % factor != offset)))
-        if off > MAX_OFF_ROWS:
-            raise ScanFileError(where, f"{off:.0%} of its points lie on rows the model predicts: a full-resolution "
-                                       f"{sensor.name} scan? pass drop_beams={factor} (--drop-beams {factor}) to "
-                                       f"up-sample its rows {offset}::{factor}")
+    if drop_beams or not len(points):
+        return
+    if rows is not None:
+        beams = sensor.beams // factor
+        if int(np.max(rows)) >= beams:
+            raise ScanFileError(where, f"its rows reach {int(np.max(rows))} but the model's input sensor has "
+                                       f"{beams}: a full-resolution {sensor.name} scan? pass drop_beams={factor} "
+                                       f"(--drop-beams {factor}) to up-sample its rows {offset}::{factor}")
+        return
+    point_row = point_rows(points, sensor)
+    off = float(np.mean((point_row >= 0) & (point_row % factor != offset)))
+    if off > MAX_OFF_ROWS:
+        raise ScanFileError(where, f"{off:.0%} of its points lie on rows the model predicts: a full-resolution "
+                                   f"{sensor.name} scan? pass drop_beams={factor} (--drop-beams {factor}) to "
+                                   f"up-sample its rows {offset}::{factor}")
 
 
 #: Vertical field of view a checkpoint tolerates between its training sensor and the one it is applied to, deg.
@@ -504,8 +516,8 @@ class Upsampler:
 
     def upsample_batch(self, frames: Sequence[np.ndarray], *, sensor: "Sensor | str | dict | None" = None,
                        drop_beams: int | None = None, mc_samples: int = 0, max_rel_std: float = 0.03,
-                       with_std: bool = False, batch: int = 8,
-                       keep: "str | float | None" = None) -> list[np.ndarray]:
+                       with_std: bool = False, batch: int = 8, keep: "str | float | None" = None,
+                       rows: "Sequence[np.ndarray | None] | None" = None) -> list[np.ndarray]:
         """Up-sample several scans, ``batch`` frames per forward pass; returns one array per frame.
 
         Args:
@@ -517,6 +529,9 @@ class Upsampler:
             mc_samples, max_rel_std: MC dropout (see :meth:`predict`).
             with_std: append the MC std (metres) as a column before the confidence.
             keep: the output policy (default: the Upsampler's, see the module docstring).
+            rows: per frame, its points' rows on the scan's own sensor where the scan gives them (a capture's or a
+                driver's rings: :attr:`flashsr.sources.Rotation.rows`), or None: rows from the points'
+                elevations (:func:`low_res_input`).
 
         Returns:
             per frame ``(N_i + P_i, C [+1] + 1)`` float32: the input points bit-exactly, then ``P_i`` predicted
@@ -527,9 +542,12 @@ class Upsampler:
                 without ``drop_beams``), named ``frame <i>``.
         """
         sensor = self.checked_sensor(sensor, drop_beams=drop_beams, mc_samples=mc_samples, with_std=with_std)
-        for i, p in enumerate(frames):
-            check_scan(np.asarray(p), sensor, self.factor, self.offset, drop_beams, f"frame {i}")
-        inputs = [low_res_input(p, sensor, self.factor, self.offset, drop_beams) for p in frames]
+        rows = [None] * len(frames) if rows is None else list(rows)
+        if len(rows) != len(frames):
+            raise ValueError(f"rows: {len(rows)} arrays for {len(frames)} frames")
+        for i, (p, r) in enumerate(zip(frames, rows)):
+            check_scan(np.asarray(p), sensor, self.factor, self.offset, drop_beams, f"frame {i}", r)
+        inputs = [low_res_input(p, sensor, self.factor, self.offset, drop_beams, r) for p, r in zip(frames, rows)]
         out: list[np.ndarray] = []
         for start in range(0, len(inputs), batch):
             chunk = inputs[start:start + batch]
@@ -553,9 +571,10 @@ class Upsampler:
             raise ValueError(f"sensor {sensor.name!r} has {sensor.beams} beams, not divisible by {self.factor}")
         return sensor
 
-    def upsample(self, points: np.ndarray, **kwargs) -> np.ndarray:
-        """Up-sample one scan; keyword arguments as in :meth:`upsample_batch`."""
-        return self.upsample_batch([points], **kwargs)[0]
+    def upsample(self, points: np.ndarray, *, rows: np.ndarray | None = None, **kwargs) -> np.ndarray:
+        """Up-sample one scan (``rows``: its points' rows, one array); keyword arguments as in
+        :meth:`upsample_batch`."""
+        return self.upsample_batch([points], rows=None if rows is None else [rows], **kwargs)[0]
 
     def merge_points(self, points: np.ndarray, range_m: np.ndarray, confidence: np.ndarray,
                      std: np.ndarray | None, sensor: Sensor) -> np.ndarray:
@@ -575,24 +594,43 @@ def on_rows(model_out: torch.Tensor, offset: int) -> torch.Tensor:
     return out
 
 
-def kept_rows(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0) -> np.ndarray:
-    """``(N,)`` bool: the points of a high-res scan whose ``sensor`` row is in ``offset::factor``."""
-    rows = point_rows(points, sensor)
+def kept_rows(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0,
+              rows: np.ndarray | None = None) -> np.ndarray:
+    """``(N,)`` bool: the points of a high-res scan whose ``sensor`` row is in ``offset::factor``; ``rows``: each
+    point's row on ``sensor`` where the scan gives it (a capture's rings, :attr:`flashsr.sources.Rotation.rows`),
+    else derived from its elevation (:func:`~flashsr.projection.point_rows`)."""
+    rows = point_rows(points, sensor) if rows is None else np.asarray(rows)
     return (rows >= 0) & (rows % factor == offset)
 
 
-def keep_rows(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0) -> np.ndarray:
-    """The points ``(N, C)`` of a high-res scan whose ``sensor`` row is in ``offset::factor`` (a low-res scan)."""
-    return points[kept_rows(points, sensor, factor, offset)]
+def keep_rows(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0,
+              rows: np.ndarray | None = None) -> np.ndarray:
+    """The points ``(N, C)`` of a high-res scan whose ``sensor`` row is in ``offset::factor`` (a low-res scan);
+    ``rows`` as in :func:`kept_rows`."""
+    return points[kept_rows(points, sensor, factor, offset, rows)]
 
 
 def low_res_input(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0,
-                  drop_beams: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  drop_beams: int | None = None, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The model's input from one scan: its low-res points ``(N, C)`` (with ``drop_beams``, the rows
     ``offset::factor`` of a high-res scan, :func:`keep_rows`) and their ``(h, W)`` range image in metres on
-    ``sensor.low_res(factor, offset)``."""
-    points = keep_rows(points, sensor, factor, offset) if drop_beams else np.asarray(points)
-    return points, project(points, sensor.low_res(factor, offset)).range
+    ``sensor.low_res(factor, offset)``.
+
+    ``rows``: ``(N,)`` int row of each point on the scan's own sensor (with ``drop_beams`` the high-res
+    ``sensor``, else ``sensor.low_res(factor, offset)``), where the scan gives them (its rings); then they choose
+    the points kept and their pixels' rows. Without them rows come from the points' elevations, which pick
+    another laser's row for near points (on an indoor Ouster bag for half of them; benchmarks/README.md, "Rows
+    from rings")."""
+    points = np.asarray(points)
+    if rows is not None:
+        rows = np.asarray(rows, dtype=np.int64)
+        if drop_beams:
+            kept = kept_rows(points, sensor, factor, offset, rows)
+            points, rows = points[kept], (rows[kept] - offset) // factor
+        rows = np.where(rows < sensor.beams // factor, rows, -1)
+    elif drop_beams:
+        points = keep_rows(points, sensor, factor, offset)
+    return points, project(points, sensor.low_res(factor, offset), rows=rows).range
 
 
 def merge_points(points: np.ndarray, range_m: np.ndarray, confidence: np.ndarray, std: np.ndarray | None,

@@ -51,13 +51,13 @@ def test_every_capture_upsamples_to_full_rotations_that_keep_the_decoded_points(
     assert len(dense) > 1.5 * len(ref)  # the predicted rows were added ...
     np.testing.assert_array_equal(dense[: len(ref), :5], ref)  # ... after the rotation's own points, bit for bit
     assert (dense[: len(ref), 5] == 1).all() and ((dense[len(ref):, 5] > 0) & (dense[len(ref):, 5] <= 1)).all()
-    # every value written is that of the Python API on the independently decoded rotation
+    # every value written is that of the Python API on the independently decoded rotation, rows from its rings
     with warnings.catch_warnings():  # velodyne_vlp16.pcap: HDL-32E's product id, decoded as a VLP-16 as asked
         warnings.simplefilter("ignore", UserWarning)
         sensor = open_capture(real_data / "pcap" / capture, sensor=extra[1] if extra else None).sensor
     up = Upsampler.from_name("bilinear_skip")
     target = target_sensor(up, sensor)
-    np.testing.assert_array_equal(dense, up.upsample(ref, sensor=target, keep="all"))
+    np.testing.assert_array_equal(dense, up.upsample(ref, sensor=target, keep="all", rows=ref[:, 4].astype(int)))
     assert_on_rays_of_predicted_rows(dense[len(ref):], target)
     text = capsys.readouterr().out
     assert f"written {len(files)} rotation(s), skipped 0 existing" in text and "partial rotations dropped" in text
@@ -74,13 +74,18 @@ def test_a_model_of_another_sensor_is_refused_naming_the_one_that_fits(real_data
     assert not (tmp_path / "o").exists()
 
 
-def test_prepare_writes_the_destaggered_images_of_a_capture(real_data, tmp_path):
+def test_prepare_writes_the_projected_images_of_a_capture(real_data, tmp_path):
+    """The independently decoded first rotation, projected on the rows of its rings (not the destaggered image)."""
+    from flashsr.projection import project
+
     capture = real_data / "pcap" / "OS-1-128_v2.3.0_1024x10_lb_n3.pcap"
     assert main(["prepare", str(capture), "--out", str(tmp_path / "p")]) == 0
     images = sorted((tmp_path / "p" / "OS-1-128_v2.3.0_1024x10_lb_n3").glob("*.npy"))
     assert len(images) == 3
-    ref = np.load(real_data / "ouster-os1-128" / "OS-1-128_v2.3.0_1024x10_lb_n3_frame0_range_m_destaggered.npy")
-    np.testing.assert_array_equal(np.load(images[0]), ref)
+    ref = np.fromfile(real_data / "ouster-os1-128" / "OS-1-128_v2.3.0_1024x10_lb_n3_frame0.bin",
+                      np.float32).reshape(-1, 5)
+    want = project(ref, open_capture(capture).sensor, rows=ref[:, 4].astype(np.int64)).range
+    np.testing.assert_allclose(np.load(images[0]), want, rtol=0, atol=1e-5)
     assert json.loads((tmp_path / "p" / "prepare.json").read_text())["sensor"]["name"] == "os1-128-1024"
 
 
@@ -96,7 +101,8 @@ def test_figure_of_a_capture_rotation_that_is_not_there_is_refused(real_data, tm
                                             ("tulip_tiny_os1-128", "OS-1-128_v2.3.0_1024x10_lb_n3.pcap")])
 def test_shipped_ouster_models_beat_linear_interpolation_on_real_frames(real_data, tmp_path, model, capture):
     """The acceptance bar of the per-sensor models: all four metrics against linear interpolation in metres, on
-    the real frames of their sensor (rows 0::4 in, the full destaggered image as ground truth)."""
+    the real frames of their sensor (rows 0::4 in, the full rotation projected on the rows of its rings as ground
+    truth)."""
     out = tmp_path / "eval"
     assert main(["evaluate", "--model", model, "--compare", "bilinear", "--data", str(real_data / "pcap" / capture),
                  "--protocol", "tulip", "--out", str(out)]) == 0

@@ -57,12 +57,7 @@ def test_capture_matches_reference(decoded, real_data, name, sensor, ref, layout
     assert np.ptp(got.time_s) < 0.2 and got.time_s.min() - 0.2 < got.stamp_s < got.time_s.max() + 0.2
     assert all(r.stamp_s > p.stamp_s for p, r in zip(rots, rots[1:]))
     assert got.sensor is cap.sensor
-    if cap.kind == "ouster":
-        image = np.load(real_data / f"{ref}_range_m_destaggered.npy")
-        assert got.image.shape == image.shape == (cap.sensor.beams, cap.sensor.width)
-        np.testing.assert_allclose(got.image, image, rtol=0, atol=1e-6)
-    else:
-        assert got.image is None
+    np.testing.assert_array_equal(got.rows, want[:, 4].astype(np.int64))
 
 
 @pytest.mark.parametrize("name", [c[0] for c in CAPTURES])
@@ -94,7 +89,6 @@ def test_packet_level_decoders_match_the_captures(real_data, decoded):
     ref = decoded["OS-1-128_v2.3.0_1024x10_lb_n3.pcap"][1]
     assert (stats.rotations, stats.partial_dropped) == (2, 1)
     np.testing.assert_array_equal(rots[0].points, ref[1].points)
-    np.testing.assert_array_equal(rots[0].image, ref[1].image)
 
 
 def test_velodyne_detection(real_data):

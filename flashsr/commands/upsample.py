@@ -240,7 +240,8 @@ def _upsample_capture(upsampler: Upsampler, capture: "Capture", folder: Path, ta
         nonlocal written
         dense = upsampler.upsample_batch([r.points for r, _ in pending], sensor=target, drop_beams=args.drop_beams,
                                          mc_samples=args.mc_samples, max_rel_std=args.max_rel_std,
-                                         with_std=args.write_std, batch=args.batch)
+                                         with_std=args.write_std, batch=args.batch,
+                                         rows=[r.rows for r, _ in pending])
         for (_, path), points in zip(pending, dense):
             try:
                 write_scan(path, points, overwrite=True, confidence=True)
@@ -316,8 +317,9 @@ def _run_bag(args: argparse.Namespace, src: Path, dst: Path) -> None:
 
     def upsample(cloud: "rosbag.BagCloud") -> "np.ndarray | DenseCloud":
         target = _target(upsampler, cloud.sensor, args) if cloud.sensor else sensor or upsampler.sensor
+        rows = cloud.rows(target, upsampler.factor, upsampler.offset, args.drop_beams)
         try:
-            dense = upsampler.upsample(cloud.points, sensor=target, drop_beams=args.drop_beams,
+            dense = upsampler.upsample(cloud.points, sensor=target, drop_beams=args.drop_beams, rows=rows,
                                        mc_samples=args.mc_samples, max_rel_std=args.max_rel_std)
         except ScanFileError as e:  # the cloud does not fit (another sensor's, a high-res one without drop_beams)
             where = f"cloud {cloud.index} of {args.topic or 'its cloud topic'}"
@@ -325,7 +327,7 @@ def _run_bag(args: argparse.Namespace, src: Path, dst: Path) -> None:
         if cloud.ring is None:
             return dense
         measured = (np.ones(len(cloud.points), bool) if args.drop_beams is None
-                    else kept_rows(cloud.points, target, upsampler.factor, upsampler.offset))
+                    else kept_rows(cloud.points, target, upsampler.factor, upsampler.offset, rows))
         return dense_fields(dense, int(measured.sum()), cloud.ring[measured],
                             None if cloud.time_s is None else cloud.time_s[measured], target, upsampler.factor,
                             upsampler.offset, high_res_input=args.drop_beams is not None)

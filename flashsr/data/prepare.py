@@ -96,7 +96,8 @@ def prepare(input_dir: "str | Path", out_dir: "str | Path", sensor: Sensor, *, c
 
 def prepare_capture(capture: "Capture", out_dir: "str | Path", *, progress: bool = True) -> PrepareReport:
     """Every complete rotation of a sensor capture to ``out_dir/<capture stem>/<index>.npy``: its range image on
-    the capture's own sensor (:func:`flashsr.sources.rotation_image`; Ouster: the destaggered image). Resumable
+    the capture's own sensor (:func:`flashsr.sources.rotation_image`: its points on the rows of their rings, as
+    ``flashsr evaluate`` and ``upsample`` see it). Resumable
     and refused on a folder prepared with another sensor, as :func:`prepare`."""
     from flashsr.io import output_name
     from flashsr.sources import rotation_image

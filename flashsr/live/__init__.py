@@ -79,9 +79,9 @@ class _RotationUpsampler:
         if rotation.sensor not in self.targets:
             self.targets[rotation.sensor] = target_sensor(up, rotation.sensor, self.drop_beams)
         target = self.targets[rotation.sensor]
-        dense = up.upsample(rotation.points[:, :4], sensor=target, drop_beams=self.drop_beams)
+        dense = up.upsample(rotation.points[:, :4], sensor=target, drop_beams=self.drop_beams, rows=rotation.rows)
         measured = (np.ones(len(rotation.points), bool) if self.drop_beams is None
-                    else kept_rows(rotation.points, target, up.factor, up.offset))
+                    else kept_rows(rotation.points, target, up.factor, up.offset, rotation.rows))
         return rotation, dense_fields(dense, int(measured.sum()), rotation.points[measured, 4].astype(np.int64),
                                       rotation.time_s[measured], target, up.factor, up.offset,
                                       high_res_input=self.drop_beams is not None)

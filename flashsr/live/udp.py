@@ -1,5 +1,5 @@
-"""UDP transport of LiDAR packets: a receiver bound to a port, pcap captures read with ``dpkt``, and their replay
-to a loopback port (so that a replay goes through the same socket path as a live sensor).
+"""UDP transport of LiDAR packets: a receiver bound to a port, pcap captures read with the run's one reader of
+the file (:mod:`flashsr.sources.pcap`), and their replay to a loopback port (so that a replay goes through the same socket path as a live sensor).
 
 A replay ends with one empty datagram: a receiver made with ``end_on_empty=True`` stops there once it has read
 every packet before it (loopback UDP keeps the order), so the end of a replay needs no timeout.
@@ -20,9 +20,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import BinaryIO, Callable, Iterable, Iterator, NamedTuple
-
-import dpkt
+from typing import Callable, Iterable, Iterator, NamedTuple
 
 #: ``SO_TIMESTAMPNS`` (= ``SCM_TIMESTAMPNS``) on Linux; the socket module does not export it.
 _SO_TIMESTAMPNS = 35 if sys.platform.startswith("linux") else None
@@ -37,7 +35,7 @@ class PortInUseError(ValueError):
 
 
 class PcapError(ValueError):
-    """A capture that cannot be read (missing, not pcap/pcapng, unknown link type, no UDP packets)."""
+    """A capture that cannot be read (missing, not a classic pcap, unknown link type, corrupt, no UDP packets)."""
 
 
 class Packet(NamedTuple):
@@ -111,73 +109,29 @@ class UdpReceiver:
         self.sock.close()
 
 
-_LINK_LAYERS: dict[int, Callable[[bytes], "dpkt.Packet"]] = {
-    dpkt.pcap.DLT_EN10MB: lambda buf: dpkt.ethernet.Ethernet(buf).data,
-    dpkt.pcap.DLT_LINUX_SLL: lambda buf: dpkt.sll.SLL(buf).data,
-    dpkt.pcap.DLT_RAW: dpkt.ip.IP,
-    101: dpkt.ip.IP,  # LINKTYPE_RAW as libpcap writes it
-    dpkt.pcap.DLT_NULL: lambda buf: dpkt.loopback.Loopback(buf).data,
-    dpkt.pcap.DLT_LOOP: lambda buf: dpkt.loopback.Loopback(buf).data,
-}
-
-
-def _open_reader(path: Path, fh: BinaryIO) -> "dpkt.pcap.Reader | dpkt.pcapng.Reader":
-    try:
-        return dpkt.pcap.Reader(fh)
-    except (ValueError, dpkt.dpkt.Error):
-        fh.seek(0)
-    try:
-        return dpkt.pcapng.Reader(fh)
-    except (ValueError, dpkt.dpkt.Error):
-        raise PcapError(f"{path}: not a pcap or pcapng capture") from None
-
-
-def _corruption(path: Path) -> tuple[int | None, str | None]:
-    """Byte offset and description of the corrupt record of a classic pcap (:func:`flashsr.sources.pcap_layout`);
-    ``(None, None)`` for a whole (or merely truncated) one."""
-    from flashsr.sources import CaptureError, pcap_layout
-
-    try:
-        layout = pcap_layout(path)
-    except CaptureError:  # a pcap without packets: the reader finds none
-        return None, None
-    return layout.corrupt_at, layout.corruption()
-
-
 def _datagrams(path: Path) -> Iterator[tuple[int, float, bytes]]:
-    """``(destination port, capture time s, payload)`` of every UDP/IPv4 datagram of a capture, up to its corrupt
-    bytes if any (then :class:`PcapError`)."""
-    if not path.is_file():
-        raise PcapError(f"{path}: no such capture file")
-    with open(path, "rb") as fh:
-        reader = _open_reader(path, fh)
-        ip_layer = _LINK_LAYERS.get(reader.datalink())
-        if ip_layer is None:
-            raise PcapError(f"{path}: unsupported link type {reader.datalink()}")
-        corrupt_at, corruption = _corruption(path) if isinstance(reader, dpkt.pcap.Reader) else (None, None)
-        try:
-            for ts, buf in reader:
-                if corrupt_at is not None and fh.tell() > corrupt_at:  # dpkt read the record at corrupt_at
-                    raise PcapError(f"{path}: {corruption}")
-                try:
-                    ip = ip_layer(buf)
-                except (ValueError, dpkt.dpkt.Error):
-                    continue
-                udp = getattr(ip, "data", None)
-                if isinstance(ip, dpkt.ip.IP) and isinstance(udp, dpkt.udp.UDP):
-                    yield udp.dport, float(ts), bytes(udp.data)
-        except (ValueError, dpkt.dpkt.Error) as e:
-            raise PcapError(f"{path}: corrupt capture ({e})") from None
+    """``(destination port, capture time s, payload)`` of every UDP/IPv4 datagram of a capture (the run's one
+    reader of the file, :mod:`flashsr.sources.pcap`), up to its corrupt bytes if any (then :class:`PcapError`)."""
+    from flashsr.sources import CaptureError, pcap
+
+    try:
+        capture = pcap.read(path)
+        yield from capture.datagrams()
+    except CaptureError as e:
+        raise PcapError(str(e)) from None
+    corruption = capture.layout.corruption()
+    if corruption is not None:
+        raise PcapError(f"{path}: {corruption}")
 
 
 def read_pcap(path: "str | Path", port: int) -> Iterator[tuple[float, bytes]]:
     """The UDP payloads sent to ``port`` in a capture, in order, with their capture time (s since the epoch).
 
-    Raises :class:`PcapError` (at the first ``next``) when the file is missing, not pcap/pcapng, or of a link
-    type other than Ethernet, Linux cooked, raw IP or BSD loopback; a truncated capture ends at its last whole
-    packet; a pcap with corrupt bytes inside (:func:`flashsr.sources.check_pcap`) raises :class:`PcapError`
-    naming their offset after the packets before them. Frames that do not parse as UDP over IPv4 are skipped, IPv4 fragments too: a capture of reassembled
-    datagrams replays, a fragmented one does not.
+    Raises :class:`PcapError` (at the first ``next``) when the file is missing, not a classic pcap (pcapng is
+    refused, as :func:`flashsr.sources.check_pcap` does), or of a link type other than Ethernet, Linux cooked, raw
+    IP or BSD loopback; a truncated capture ends at its last whole packet; a pcap with corrupt bytes inside raises
+    :class:`PcapError` naming their offset after the packets before them. Frames that are not UDP over IPv4 are
+    skipped; IPv4 fragments are reassembled.
     """
     return ((ts, data) for dport, ts, data in _datagrams(Path(path)) if dport == port)
 

@@ -10,15 +10,14 @@ never mixed in, and counted by cause (:mod:`flashsr.sources.assembly`): :attr:`C
 (its README):
 
 - points ``(N, 5)`` float32: x, y, z metres in the sensor frame, intensity (Velodyne 0-255; Ouster reflectivity),
-  ring (Velodyne: velodyne_decoder's ring, 0 = lowest laser; Ouster: image row, 0 = top beam);
-- Ouster rotations keep only returns with range > 0 and also carry the destaggered range image.
+  ring (Velodyne: velodyne_decoder's ring, 0 = lowest laser; Ouster: image row, 0 = top beam): in both the point's
+  row on the rotation's sensor (:attr:`Rotation.rows`), which every range image of a rotation uses;
+- Ouster rotations keep only returns with range > 0.
 
 Problems with a file raise :class:`CaptureError` (a ``ValueError``) naming the file and the problem.
 """
 from __future__ import annotations
 
-import mmap
-import struct
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,7 +51,6 @@ class Rotation:
             stamp); Ouster the timestamp of its first column.
         sensor: full-resolution layout of this sensor (per-laser elevation table).
         index: 0-based index among the complete rotations of the source.
-        image: Ouster only: ``(H, W)`` float32 range image in metres, destaggered, row 0 = top beam, 0 = no return.
     """
 
     points: np.ndarray
@@ -60,7 +58,12 @@ class Rotation:
     stamp_s: float
     sensor: Sensor
     index: int
-    image: np.ndarray | None = None
+
+    @property
+    def rows(self) -> np.ndarray:
+        """``(N,)`` int64 row of each point on :attr:`sensor`: its ring (both decoders number the lasers as the
+        sensor's rows), so the laser that measured a point chooses its row, never its elevation."""
+        return self.points[:, 4].astype(np.int64)
 
 
 @dataclass
@@ -190,38 +193,11 @@ class PcapLayout(NamedTuple):
 def pcap_layout(path: "str | Path") -> PcapLayout:
     """Walk the record headers of the classic pcap ``path`` up to the first that is not one (lengths or a
     sub-second field no pcap writer produces: garbage written into the file) or a record cut off by the end of
-    the file. Raises :class:`CaptureError` for a missing file, pcapng, any other format and a pcap without
-    packets."""
-    path = Path(path)
-    if not path.is_file():
-        raise CaptureError(path, "no such file")
-    size = path.stat().st_size
-    with path.open("rb") as f:
-        head = f.read(24)
-        if head[:4] == _PCAPNG_MAGIC:
-            raise CaptureError(path, "pcapng is not supported; convert it with `editcap -F pcap IN.pcapng OUT.pcap`")
-        if len(head) < 24 or head[:4] not in _PCAP_MAGICS:
-            raise CaptureError(path, f"not a pcap file (starts with {head[:4].hex() or 'nothing'}, "
-                                     "expected the pcap magic a1b2c3d4 or a1b23c4d)")
-        if size == 24:
-            raise CaptureError(path, "pcap holds no packets")
-        order, subsecond = _PCAP_MAGICS[head[:4]], 10**9 if head[:4] in _NANOSECOND_MAGICS else 10**6
-        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
-            offset, records = 24, 0
-            while offset < size:
-                if offset + 16 > size:
-                    return PcapLayout(records, size, truncated=f"truncated: packet record {records} header ends "
-                                      f"past the end of the file ({size} bytes); the capture was cut off")
-                _, fraction, incl, orig = struct.unpack_from(order + "4I", buf, offset)
-                if not (0 < incl <= min(orig, _MAX_RECORD) and fraction < subsecond):
-                    return PcapLayout(records, size, corrupt_at=offset)
-                if offset + 16 + incl > size:
-                    return PcapLayout(records, size, truncated=f"truncated: packet record {records} ends at byte "
-                                      f"{offset + 16 + incl}, past the end of the file ({size} bytes); the capture "
-                                      "was cut off")
-                offset += 16 + incl
-                records += 1
-    return PcapLayout(records, size)
+    the file (:mod:`flashsr.sources.pcap`, the run's one reader of the file). Raises :class:`CaptureError` for a
+    missing file, pcapng, any other format and a pcap without packets."""
+    from flashsr.sources import pcap
+
+    return pcap.read(path).layout
 
 
 def check_pcap(path: "str | Path") -> PcapLayout:
@@ -231,9 +207,8 @@ def check_pcap(path: "str | Path") -> PcapLayout:
     Corrupt bytes after some packets are returned as :attr:`PcapLayout.corrupt_at`. Decision: the capture is read
     up to there and then fails (:class:`Capture` raises after the rotations before it; ``flashsr upsample`` writes
     those and exits 1, ``flashsr stream`` publishes them and exits 1); there is no resynchronisation past the
-    garbage, because the packets are read by the decoders' own pcap readers (velodyne_decoder's; ouster-sdk's,
-    which reassembles IP fragments), which stop at the corruption: finding the next record here would not make
-    them read it.
+    garbage: a record header found by searching the bytes after it could be garbage too, and a capture that holds
+    garbage is reported rather than read in part without a word.
     """
     layout = pcap_layout(path)
     if layout.truncated:
@@ -320,12 +295,17 @@ def is_bag(path: "str | Path") -> bool:
 
 
 def rotation_image(rot: Rotation, sensor: Sensor | None = None) -> np.ndarray:
-    """``(H, W)`` float32 range image in metres of ``rot`` for ``sensor`` (default its own): the sensor's
-    destaggered image where it has one of that shape (Ouster), else the points projected
-    (:func:`flashsr.projection.project`)."""
+    """``(H, W)`` float32 range image in metres of ``rot`` for ``sensor`` (default its own): its points projected
+    (:func:`flashsr.projection.project`) on the rows of their rings (:attr:`Rotation.rows`) where ``sensor`` has
+    the rotation's beams (rows counted from its ``row0``), else on rows from their elevations.
+
+    Decision (issue 22, "one Ouster path"): an Ouster rotation is its points projected, as ``flashsr upsample`` and
+    ``stream`` see it, not the SDK's destaggered image, whose pixels lie 0.48 m from the measured points on average
+    where the projected ones lie 0.045 m away (OS1-128 capture; benchmarks/README.md, "One Ouster path")."""
     from flashsr.projection import project
 
     sensor = sensor or rot.sensor
-    if rot.image is not None and rot.image.shape == (sensor.beams, sensor.width):
-        return np.ascontiguousarray(rot.image, dtype=np.float32)
-    return project(rot.points, sensor).range
+    rows = None
+    if sensor.beams == rot.sensor.beams:
+        rows = rot.rows if sensor.row0 == rot.sensor.row0 else sensor.beams - 1 - rot.rows
+    return project(rot.points, sensor, rows=rows).range

@@ -10,11 +10,11 @@ duplicate column is dropped; a frame is published only if its azimuth coverage (
 assembler's test, so a frame may miss a few scattered packets (their columns hold no points) but never a sector.
 The frame's packets, in column order, are batched by the SDK's ``FrameBatcher``.
 Points are the staggered frame's pixels with range > 0, in row-major order, in the sensor frame (``XYZLut``), with
-reflectivity as intensity and the row (0 = top beam) as ring; ``image`` is the destaggered range in metres. Only the
-first return is read.
+reflectivity as intensity and the row (0 = top beam) as ring. Only the first return is read.
 """
 from __future__ import annotations
 
+from itertools import islice
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -53,7 +53,7 @@ def sensor_from_ouster_metadata(metadata: str, name: str | None = None, *, width
     Rows are the beams at their ``beam_altitude_angles`` (row 0 = top beam), ``width`` the metadata's columns per
     frame unless given, the beam height the ``lidar_to_sensor_transform``'s z offset (the radial
     ``lidar_origin_to_beam_origin_mm`` has no place in a Sensor and is left out). Columns use the ``"rangenet"``
-    azimuth, which turns the way the destaggered image does: projecting a rotation's points gives its ``image``
+    azimuth, which turns the way the SDK's destaggered image does: projecting a rotation's points gives that image
     rolled by the beams' mean azimuth offset (about 12 of 1024 columns on the OS1s). ``name`` defaults to
     ``<product line>-<width>`` (``os1-128-1024``; ``ouster-<beams>-<width>`` without a product line).
     """
@@ -96,24 +96,22 @@ def open_pcap(path: Path, metadata: Path) -> Capture:
     _check_packet_size(path, metadata, info)
 
     def decode(stats: DecodeStats) -> Iterator[Rotation]:
-        from ouster.sdk import pcap
+        from flashsr.sources import pcap
 
-        packets = (p for _, p in pcap.PcapPacketSource(str(path), sensor_info=[info])
-                   if isinstance(p, _core().LidarPacket))
-        yield from _rotations(packets, info, layout, stats, path.name)
+        payloads = (d.payload for d in pcap.read(path).datagrams())
+        yield from _rotations(_lidar_packets(payloads, info), info, layout, stats, path.name)
 
     return Capture(path, layout, "ouster", decode)
 
 
 def _check_packet_size(path: Path, metadata: Path, info, probe: int = 1000) -> None:
-    """Refuse metadata whose lidar packet size is not among the UDP payload sizes of the first ``probe`` packets
-    of the capture (IP fragments reassembled by the SDK): another sensor's or another profile's metadata."""
-    from ouster.sdk.pcap import pcap
+    """Refuse metadata whose lidar packet size is not among the UDP payload sizes of the first ``probe`` datagrams
+    of the capture (IP fragments reassembled, :mod:`flashsr.sources.pcap`): another sensor's or another profile's
+    metadata."""
+    from flashsr.sources import pcap
 
-    core = _core()
-    want = core.PacketFormat(info).lidar_packet_size
-    sizes = sorted({size for stream in pcap._packet_info_stream(str(path), probe).udp_streams.values()
-                    for size in dict(stream.payload_size_counts)})
+    want = _core().PacketFormat(info).lidar_packet_size
+    sizes = sorted({len(d.payload) for d in islice(pcap.read(path).datagrams(), probe)})
     if want not in sizes:
         raise CaptureError(path, f"metadata {metadata.name} does not fit the capture: it describes lidar packets of "
                                  f"{want} bytes ({info.format.udp_profile_lidar} profile, {info.format.pixels_per_column}"
@@ -133,22 +131,23 @@ def decode_packets(packets: Iterable[bytes], metadata: str, *, stats: DecodeStat
         stats: optional :class:`~flashsr.sources.DecodeStats`, updated as rotations are yielded or dropped.
 
     Yields:
-        :class:`~flashsr.sources.Rotation` per complete frame (with ``image``); partial frames are counted.
+        :class:`~flashsr.sources.Rotation` per complete frame; partial frames are counted.
     """
-    core = _core()
     info = sensor_info(metadata)
-    layout = _layout(metadata)
+    yield from _rotations(_lidar_packets(packets, info), info, _layout(metadata), stats or DecodeStats(),
+                          "the packets")
+
+
+def _lidar_packets(payloads: Iterable[bytes], info) -> Iterator:
+    """``ouster.sdk`` ``LidarPacket`` of each payload of the metadata's lidar packet size (IMU packets skipped)."""
+    core = _core()
     fmt = core.PacketFormat(info)
     size = fmt.lidar_packet_size
-
-    def lidar_packets() -> Iterator:
-        for data in packets:
-            if len(data) == size:
-                packet = core.LidarPacket(fmt)
-                packet.buf[:] = np.frombuffer(data, dtype=np.uint8)
-                yield packet
-
-    yield from _rotations(lidar_packets(), info, layout, stats or DecodeStats(), "the packets")
+    for data in payloads:
+        if len(data) == size:
+            packet = core.LidarPacket(fmt)
+            packet.buf[:] = np.frombuffer(data, dtype=np.uint8)
+            yield packet
 
 
 def _rotations(packets: Iterable, info, sensor: Sensor, stats: DecodeStats, source: str) -> Iterator[Rotation]:
@@ -217,8 +216,7 @@ def _finish(frame, info, lut, sensor: Sensor, stats: DecodeStats) -> Rotation:
             else np.zeros(len(rows)))
     points = np.column_stack([lut(rng)[hit], refl, rows]).astype(np.float32)
     stamps = np.asarray(frame.timestamp, dtype=np.float64) * 1e-9
-    image = core.destagger(info, rng).astype(np.float32) / np.float32(1000.0)
     rotation = Rotation(points, stamps[cols], float(stamps[frame.get_first_valid_column()]), sensor,
-                        stats.rotations, image)
+                        stats.rotations)
     stats.rotations += 1
     return rotation

@@ -128,6 +128,30 @@ class BagCloud:
     sensor: Sensor | None = None
     seq: int = 0
 
+    def rows(self, target: Sensor, factor: int, offset: int = 0, drop_beams: int | None = None
+             ) -> np.ndarray | None:
+        """``(N,)`` int64 row of each point on the cloud's own sensor (with ``drop_beams`` the high-res
+        ``target``, else ``target.low_res(factor, offset)``) from its rings, for
+        :meth:`flashsr.infer.Upsampler.upsample`; None where rows must come from elevations (no ring field).
+
+        Decoded packets number their rings as the rows of :attr:`sensor` (:attr:`flashsr.sources.Rotation.rows`).
+        A PointCloud2's rings are the driver's laser numbers in elevation order, bottom first (velodyne_pointcloud)
+        or top first (ouster-ros): the order is read from the cloud (the mean elevation of its lowest and highest
+        ring); rings numbering more lasers than the sensor has are not its rows (None)."""
+        if self.ring is None or not len(self.ring):
+            return None
+        ring = self.ring.astype(np.int64)
+        if self.sensor is not None:
+            return ring
+        beams = target.beams if drop_beams else target.low_res(factor, offset).beams
+        top, bottom = int(ring.max()), int(ring.min())
+        if top >= beams or bottom < 0:
+            return None
+        z, dist = self.points[:, 2].astype(np.float64), np.hypot(self.points[:, 0], self.points[:, 1])
+        elev = np.arctan2(z, dist)
+        bottom_first = elev[ring == top].mean() > elev[ring == bottom].mean()
+        return ring if bottom_first == (target.row0 == "bottom") else beams - 1 - ring
+
 
 @dataclass
 class BagReport:

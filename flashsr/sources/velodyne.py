@@ -150,13 +150,20 @@ def sensor_from_calibration(calibration, name: str, *, max_range: float = 200.0,
 
 
 def looks_like_velodyne(path: "str | Path") -> bool:
-    """True when most of the first UDP payloads of the pcap at ``path`` are Velodyne data packets."""
-    sizes = [len(data) for _, data in islice(_vd().util.iter_pcap(str(path)), _PROBE)]
+    """True when most of the first UDP payloads of the pcap at ``path`` are Velodyne data packets (read with the
+    run's one reader of the file, :mod:`flashsr.sources.pcap`)."""
+    from flashsr.sources import pcap
+
+    sizes = [len(d.payload) for d in islice(pcap.read(path).datagrams(), _PROBE)]
     return bool(sizes) and sum(s == PACKET_SIZE for s in sizes) * 2 > len(sizes)
 
 
 def _payloads(path: Path) -> Iterator[tuple[float, bytes]]:
-    return ((stamp, bytes(data)) for stamp, data in _vd().util.iter_pcap(str(path)) if len(data) == PACKET_SIZE)
+    """``(capture time s, payload)`` of the capture's 1206-byte UDP payloads, from :mod:`flashsr.sources.pcap`
+    (velodyne_decoder gets the packets, not the file)."""
+    from flashsr.sources import pcap
+
+    return ((d.time_s, d.payload) for d in pcap.read(path).datagrams() if len(d.payload) == PACKET_SIZE)
 
 
 def checker(banks: bytes = b"\xee\xdd\xcc\xbb", factory: bytes | None = None
