@@ -101,12 +101,12 @@ def test_compile_that_falls_back_to_eager_is_a_failed_row(monkeypatch, tmp_path,
         raise RuntimeError("no compiler here")
 
     real = torch.compile
-    monkeypatch.setattr(torch._dynamo.config, "suppress_errors", True)
     monkeypatch.setattr(torch, "compile", lambda model, **kw: real(model, backend=failing))
     out = tmp_path / "b.json"
-    assert main(["benchmark", "--models", "bilinear", "--modes", "eager,compile", "--repeats", "1",
-                 "--mc-samples", "0", "--width", "64", "--warmup", "0", "--peak-size", "64", "--json",
-                 str(out)]) == 1
+    with torch._dynamo.config.patch(suppress_errors=True):  # dynamo's own patcher restores its config intact
+        assert main(["benchmark", "--models", "bilinear", "--modes", "eager,compile", "--repeats", "1",
+                     "--mc-samples", "0", "--width", "64", "--warmup", "0", "--peak-size", "64", "--json",
+                     str(out)]) == 1
     assert "failed: bilinear [compile]: torch.compile ran the model eagerly (no graph compiled)" in \
         capsys.readouterr().out
     rows = {r["mode"]: r for r in json.loads(out.read_text())["results"]}
