@@ -21,8 +21,9 @@ from typing import Callable, Iterator
 import torch
 from torch import nn
 
-from flashsr.bench import keep_freed_memory, model_recipe, quantize_linear
+from flashsr.bench import keep_freed_memory, model_recipe
 from flashsr.export import example_input
+from flashsr.flops import quantize_linear
 from flashsr.models import create_model
 from flashsr.models import flash as flash_mod
 from flashsr.models import layers

@@ -1,5 +1,5 @@
 """What reduced precision does to the scores of trained models: float32, bfloat16 autocast (the CPU's AMX /
-AVX-512 bf16 units), int8 (``nn.Linear`` layers dynamically quantised, :func:`flashsr.bench.quantize_linear`)
+AVX-512 bf16 units), int8 (``nn.Linear`` layers dynamically quantised, :func:`flashsr.flops.quantize_linear`)
 and ``torch.compile`` (float32, fused kernels: :meth:`flashsr.infer.Upsampler.compile`), each on the 7 real KITTI
 scans (TULIP protocol, with the per-pixel surface classes), same weights.
 
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from flashsr.bench import quantize_linear
+from flashsr.flops import quantize_linear
 from flashsr.data import find_scans, real_data_root
 from flashsr.evaluate import scan_frames, score
 from flashsr.infer import Upsampler

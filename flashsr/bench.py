@@ -1,4 +1,4 @@
-"""``flashsr benchmark``: latency of models and run modes, interleaved in one process (SPEC 5, Table III).
+"""Latency of models and run modes, interleaved in one process (SPEC 5, Table III).
 
 Method:
 
@@ -34,9 +34,7 @@ Method:
 """
 from __future__ import annotations
 
-import argparse
 import ctypes
-import json
 import platform
 import resource
 import time
@@ -47,11 +45,9 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from flashsr.errors import UsageError, WorkError
 from flashsr.export import example_input, ort_session, to_onnx
-from flashsr.flops import count_flops, matmul_peak_gflops
-from flashsr.hardware import FAST_PRECISION_FLAGS, cpu_features
-from flashsr.io import write_text_atomic
+from flashsr.flops import count_flops, matmul_peak_gflops, quantize_linear
+from flashsr.hardware import FAST_PRECISION_FLAGS, cpu_features, parse_device
 from flashsr.models import create_model, list_models
 from flashsr.models.mc_dropout import mc_predict
 
@@ -218,18 +214,6 @@ def make_call(model: torch.nn.Module, mode: str, x: torch.Tensor, threads: int |
     raise ValueError(f"unknown mode {mode!r}; choose from {MODES}")
 
 
-def quantize_linear(model: torch.nn.Module) -> torch.nn.Module:
-    """A copy of ``model`` with every ``nn.Linear`` dynamically quantised to int8 (weights per tensor, activations
-    per call; fbgemm/onednn kernels on CPU); convolutions, norms, attention products and the FFT stay float32."""
-    import copy
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # torch.ao's eager quantisation warns that it moves to torchao
-        return torch.ao.quantization.quantize_dynamic(copy.deepcopy(model).cpu(), {torch.nn.Linear},
-                                                      dtype=torch.qint8)
-
-
 def model_recipe(spec: str) -> tuple[str, dict[str, Any]]:
     """``(registered name, kwargs)`` of a registry name, a shipped model's name (its residual base and all) or a
     flashsr ``.safetensors`` checkpoint: latency depends on the architecture, not on the weights."""
@@ -372,22 +356,6 @@ def format_report(stats: list[dict[str, Any]], modes: list[str], machine: dict[s
     return "\n".join(lines)
 
 
-def parse_device(device: str) -> torch.device:
-    """``"cpu"``, ``"cuda"`` or ``"cuda:N"`` as a device that exists here; ``ValueError`` naming the problem."""
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError, ValueError):
-        raise ValueError(f"unknown device {device!r}; use cpu, cuda or cuda:N") from None
-    if dev.type not in ("cpu", "cuda"):
-        raise ValueError(f"unsupported device {device!r}; use cpu, cuda or cuda:N")
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError(f"device {device!r} requested but CUDA is not available")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise ValueError(f"device {device!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
-    return dev
-
-
 def _check_counts(*, threads: int | None, mc_dropout: float, **counts: int) -> None:
     """``ValueError`` unless batch, sizes and repeats are >= 1 and warm-up and MC samples >= 0 (``repeats=0``
     would time nothing and report rows without numbers)."""
@@ -450,51 +418,3 @@ def measure_peaks(modes: list[str], device: torch.device, size: int) -> dict[str
         dtypes.discard(torch.int8)
     return {str(d).removeprefix("torch."): matmul_peak_gflops(d, n=size, device=device)
             for d in sorted(dtypes, key=str)}
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--models", default="flash,tulip",
-                   help="comma-separated registry names, shipped model names or .safetensors checkpoints")
-    p.add_argument("--modes", default="eager,onnx", help=f"comma-separated, from {','.join(MODES)}")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
-    p.add_argument("--batch", type=int, default=1, help="frames per call")
-    p.add_argument("--height", type=int, default=16, help="input rows")
-    p.add_argument("--width", type=int, default=1024, help="input columns")
-    p.add_argument("--repeats", type=int, default=20, help="timed rounds (each times every row once)")
-    p.add_argument("--warmup", type=int, default=2, help="untimed calls per row first")
-    p.add_argument("--mc-samples", type=int, default=20, help="MC-dropout passes for the +MC rows (0: no MC rows)")
-    p.add_argument("--mc-batch", type=int, default=8, help="MC passes per forward")
-    p.add_argument("--mc-dropout", type=float, default=0.1, help="dropout rate of the models in the +MC rows")
-    p.add_argument("--threads", type=int, default=None, help="torch and onnxruntime intra-op threads")
-    p.add_argument("--malloc", choices=["keep", "default"], default="keep",
-                   help="CPU: keep freed heap memory (glibc mallopt; see keep_freed_memory) or leave glibc's default")
-    p.add_argument("--peak-size", type=int, default=4096, metavar="N",
-                   help="side of the square matrix product that measures this machine's peak GFLOP/s")
-    p.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
-
-
-def run(args: argparse.Namespace) -> int:
-    from flashsr.commands._errors import check_out_file
-
-    modes = [m for m in args.modes.split(",") if m]
-    if args.json:
-        check_out_file("--json", Path(args.json))
-    try:
-        result = benchmark([m for m in args.models.split(",") if m], modes, device=args.device,
-                           batch=args.batch, height=args.height, width=args.width, repeats=args.repeats,
-                           warmup=args.warmup, mc_samples=args.mc_samples, mc_batch=args.mc_batch,
-                           mc_dropout=args.mc_dropout, threads=args.threads, malloc=args.malloc,
-                           peak_size=args.peak_size)
-    except ValueError as e:  # benchmark() checks every argument before it times anything
-        raise UsageError(str(e)) from None
-    print(format_report(result["results"], modes, result["machine"]))
-    print(f"malloc: {result['config']['malloc']}")
-    if args.json:
-        write_text_atomic(args.json, json.dumps(result, indent=1))
-        print(f"wrote {args.json}")
-    failed = [s for s in result["results"] if s.get("error")]
-    for s in failed:
-        print(f"failed: {s['label']} [{s['mode']}]: {s['error']}")
-    if failed:
-        raise WorkError(f"{len(failed)} of {len(result['results'])} benchmark row(s) failed (listed above)")
-    return 0

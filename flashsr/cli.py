@@ -19,19 +19,19 @@ from flashsr.errors import UsageError, error_line, exit_code
 
 # verb -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("flashsr.demo", "end-to-end demo on built-in data (simulate, train a tiny model, evaluate, upsample)"),
+    "demo": ("flashsr.commands.demo", "end-to-end demo on built-in data (simulate, train a tiny model, evaluate, upsample)"),
     "project": ("flashsr.commands.project", "project a scan to a range image (.npy and .png)"),
     "prepare": ("flashsr.commands.prepare", "project a folder of scans into range-image .npy files (resumable)"),
     "split": ("flashsr.commands.split", "split a dataset by drive/sequence into train/val/test lists (seeded)"),
     "simulate": ("flashsr.simulate.cli", "write simulated LiDAR scans (KITTI layout) for any sensor"),
-    "train": ("flashsr.train.cli", "train a model from a YAML config (CPU, GPU, torchrun DDP)"),
-    "evaluate": ("flashsr.evaluate", "evaluate models on a dataset (paper metrics, both protocols)"),
-    "study": ("flashsr.study", "train variants of a config over seeds, evaluate them, report mean +- std"),
+    "train": ("flashsr.commands.train", "train a model from a YAML config (CPU, GPU, torchrun DDP)"),
+    "evaluate": ("flashsr.commands.evaluate", "evaluate models on a dataset (paper metrics, both protocols)"),
+    "study": ("flashsr.commands.study", "train variants of a config over seeds, evaluate them, report mean +- std"),
     "upsample": ("flashsr.commands.upsample", "up-sample scans with a model (files or folders)"),
     "stream": ("flashsr.commands.stream", "up-sample a live LiDAR (UDP) or a pcap replay; publish to Foxglove/MCAP"),
     "figure": ("flashsr.commands.figure", "draw a comparison figure of models on one scan (needs matplotlib)"),
-    "export": ("flashsr.export", "export a model to ONNX or TorchScript and check parity"),
-    "benchmark": ("flashsr.bench", "latency benchmark (eager, compiled, onnxruntime)"),
+    "export": ("flashsr.commands.export", "export a model to ONNX or TorchScript and check parity"),
+    "benchmark": ("flashsr.commands.benchmark", "latency benchmark (eager, compiled, onnxruntime)"),
     "models": ("flashsr.commands.models", "list registered models with their parameter counts"),
     "sensors": ("flashsr.commands.sensors", "list built-in sensors"),
 }

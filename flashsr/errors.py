@@ -115,9 +115,14 @@ class stop_signals(contextlib.AbstractContextManager):
             self._raise(pending)
 
 
+def one_line(message: object) -> str:
+    """``message`` with its whitespace (newlines included) collapsed: what ``error: ...`` prints."""
+    return " ".join(str(message).split())
+
+
 def error_line(error: BaseException) -> str:
     """The one line ``flashsr`` prints for ``error`` (after ``error: ``)."""
-    text = " ".join(str(error.args[0] if isinstance(error, KeyError) and error.args else error).split())
+    text = one_line(error.args[0] if isinstance(error, KeyError) and error.args else error)
     if isinstance(error, (UsageError, WorkError)):
         return text
     if isinstance(error, KeyboardInterrupt):
@@ -130,10 +135,11 @@ def error_line(error: BaseException) -> str:
             "report it)")
 
 
-def first_line(e: BaseException) -> str:
-    """The first line of an exception's message (``KeyError`` without its quotes), else its type name. A line
-    ending in ``:`` heads the details below it (``ERROR: Critical Metadata Issues Exist:`` then one issue a line),
-    so it is joined with the next one: the line says what, not just that."""
+def first_line(e: BaseException, *, sentence: bool = False) -> str:
+    """The first line of an exception's message (``KeyError`` without its quotes), else its type name: the one
+    helper every layer uses to quote a cause. A line ending in ``:`` heads the details below it (``ERROR: Critical
+    Metadata Issues Exist:`` then one issue a line), so it is joined with the next one: the line says what, not
+    just that. ``sentence``: only up to its first ``". "`` (torch's load errors run to a paragraph on one line)."""
     text = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)
     lines = [line.strip() for line in text.splitlines() if line.strip()]
     if not lines:
@@ -141,4 +147,5 @@ def first_line(e: BaseException) -> str:
     shown = 1
     while lines[shown - 1].endswith(":") and shown < len(lines):
         shown += 1
-    return " ".join(lines[:shown])
+    line = " ".join(lines[:shown])
+    return line.split(". ", 1)[0] if sentence else line

@@ -1,4 +1,5 @@
-"""``flashsr export``: a model as ONNX or TorchScript, checked against PyTorch before it is written.
+"""A model as ONNX or TorchScript, checked against PyTorch before it is written (``flashsr export``:
+:mod:`flashsr.commands.export`).
 
 Decisions:
 
@@ -19,21 +20,18 @@ Decisions:
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import copy
 import io
 import math
 import warnings
-from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 import torch
 from torch import nn
 
-from flashsr.errors import UsageError, WorkError
-from flashsr.io import atomic_write
+from flashsr.errors import first_line
 
 FORMATS = {"onnx": ".onnx", "torchscript": ".pt"}
 
@@ -122,36 +120,6 @@ def export(model: nn.Module, fmt: str, height: int = 16, width: int = 1024) -> b
     raise ValueError(f"format must be one of {sorted(FORMATS)}, got {fmt!r}")
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", required=True, help="checkpoint (.safetensors, official .pth) or registry model name")
-    p.add_argument("--format", choices=sorted(FORMATS), default="onnx")
-    p.add_argument("--out", default=None, help="output file (default: <model>.onnx / <model>.pt here)")
-    p.add_argument("--height", type=int, default=16, help="input rows (low-res beams)")
-    p.add_argument("--width", type=int, default=1024, help="input columns")
-    p.add_argument("--tol", type=float, default=1e-4, help="max abs diff allowed against PyTorch")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
-
-
-def _input_files(spec: str) -> list[Path]:
-    """The file(s) ``--model spec`` reads: the checkpoint itself, or the shipped weights of a model name."""
-    if Path(spec).is_file():
-        return [Path(spec)]
-    from flashsr.models.pretrained import shipped_models, weights_path
-
-    try:
-        return [weights_path(spec)] if spec in shipped_models() else []
-    except (KeyError, ValueError, OSError):
-        return []
-
-
-def same_file(a: Path, b: Path) -> bool:
-    """Whether ``a`` and ``b`` name one file (symlinks resolved; hard links by inode); False if ``b`` is absent."""
-    try:
-        return a.resolve() == b.resolve() or (b.exists() and a.exists() and a.samefile(b))
-    except OSError:
-        return False
-
-
 def check_input_size(model: nn.Module, height: int, width: int) -> None:
     """Raise ``ValueError`` unless a ``height x width`` input fits ``model`` (its own check, else one forward)."""
     if hasattr(model, "check_input_size"):
@@ -161,49 +129,4 @@ def check_input_size(model: nn.Module, height: int, width: int) -> None:
         with torch.no_grad():
             model.eval()(example_input(1, height, width))
     except (ValueError, RuntimeError) as e:
-        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ValueError(f"input {height}x{width} does not fit this model ({reason})") from None
-
-
-def run(args: argparse.Namespace) -> int:
-    from flashsr.commands._errors import check_out_file, first_line, load_upsampler
-
-    if args.height < 1 or args.width < 1:
-        raise UsageError(f"--height and --width must be >= 1, got {args.height}x{args.width}")
-    if not args.tol > 0:
-        raise UsageError(f"--tol must be > 0, got {args.tol:g}")
-    out = Path(args.out or Path(args.model).stem + FORMATS[args.format])
-    # --overwrite replaces an earlier export, never an input (the checkpoint, through a symlink or a hard link)
-    for src in _input_files(args.model):
-        if same_file(src, out):
-            raise UsageError(f"--out {out} is the input model {src}; choose another output file")
-    if out.is_dir():
-        raise UsageError(f"--out {out} is a directory; give a file name, e.g. "
-                         f"{out / (Path(args.model).stem + FORMATS[args.format])}")
-    check_out_file("--out", out, args.overwrite)
-    model = load_upsampler(args.model).model
-    try:
-        check_input_size(model, args.height, args.width)
-    except ValueError as e:
-        raise UsageError(f"--height {args.height} --width {args.width}: {first_line(e)}") from None
-    try:
-        data = export(model, args.format, args.height, args.width)
-    except Exception as e:  # noqa: BLE001 - a model that does not trace/export is a failure of the work, not usage
-        raise WorkError(f"{args.format} export failed: {type(e).__name__}: {first_line(e)}; not written") from None
-    try:
-        diffs = parity(model, data, args.format, args.height, args.width)
-    except Exception as e:  # noqa: BLE001 - an exported file that cannot run at some batch size is a failed check
-        raise WorkError(f"the exported model fails to run: {type(e).__name__}: {first_line(e)}; not written") \
-            from None
-    worst = max(diffs.values())
-    print(f"{args.format} parity vs PyTorch: "
-          + ", ".join(f"batch {b}: max abs diff {d:.3g}" for b, d in diffs.items()))
-    if not worst < args.tol:
-        raise WorkError(f"max abs diff {worst:.3g} >= {args.tol:g}; not written")
-    try:
-        with atomic_write(out, overwrite=args.overwrite) as f:
-            f.write(data)
-    except OSError as e:
-        raise WorkError(f"{out}: cannot write ({e.strerror or e}); not written") from None
-    print(f"{out}: {len(data) / 1e6:.1f} MB")
-    return 0
+        raise ValueError(f"input {height}x{width} does not fit this model ({first_line(e)})") from None

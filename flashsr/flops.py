@@ -33,6 +33,18 @@ def model_flops(model: torch.nn.Module, x: torch.Tensor) -> int:
     return count_flops(lambda: model(x))
 
 
+def quantize_linear(model: torch.nn.Module) -> torch.nn.Module:
+    """A copy of ``model`` with every ``nn.Linear`` dynamically quantised to int8 (weights per tensor, activations
+    per call; fbgemm/onednn kernels on CPU); convolutions, norms, attention products and the FFT stay float32."""
+    import copy
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # torch.ao's eager quantisation warns that it moves to torchao
+        return torch.ao.quantization.quantize_dynamic(copy.deepcopy(model).cpu(), {torch.nn.Linear},
+                                                      dtype=torch.qint8)
+
+
 def matmul_peak_gflops(dtype: torch.dtype = torch.float32, *, n: int = 4096, repeats: int = 5,
                        device: "str | torch.device" = "cpu") -> float:
     """GFLOP/s of the fastest of ``repeats`` ``(n, n) @ (n, n)`` products in ``dtype`` (after one warm-up).
@@ -44,8 +56,6 @@ def matmul_peak_gflops(dtype: torch.dtype = torch.float32, *, n: int = 4096, rep
     gen = torch.Generator(device="cpu").manual_seed(0)
     a = torch.randn(n, n, generator=gen)
     if dtype == torch.int8:
-        from flashsr.bench import quantize_linear
-
         layer = torch.nn.Linear(n, n, bias=False)
         with torch.no_grad():
             layer.weight.copy_(torch.randn(n, n, generator=gen))

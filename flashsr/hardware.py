@@ -1,8 +1,13 @@
-"""What this machine's CPU can do fast: the instruction-set flags that decide whether reduced precision is native
-(AMX tiles, AVX-512 bf16, VNNI) or emulated, slower than float32."""
+"""What this machine has: the devices a ``--device`` may name (:func:`parse_device`), and the CPU's instruction-set
+flags that decide whether reduced precision is native (AMX tiles, AVX-512 bf16, VNNI) or emulated, slower than
+float32."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import torch
 
 #: CPU features that decide which reduced-precision mode can be fast: AMX tiles (bf16, int8), AVX-512 bf16 and
 #: VNNI (int8 dot products); without them bf16 autocast and int8 run emulated, slower than float32.
@@ -24,3 +29,21 @@ def cpu_features(cpuinfo: "str | Path" = "/proc/cpuinfo") -> list[str]:
 def native_bf16(features: "list[str] | None" = None) -> bool:
     """Whether bf16 runs natively on this CPU (AMX or AVX-512 bf16), from ``features`` (default: this CPU's)."""
     return any(f in NATIVE_BF16_FLAGS for f in (cpu_features() if features is None else features))
+
+
+def parse_device(device: str) -> "torch.device":
+    """``"cpu"``, ``"cuda"`` or ``"cuda:N"`` as a device that exists here; ``ValueError`` naming the problem."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(f"unknown device {device!r}; use cpu, cuda or cuda:N") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"unsupported device {device!r}; use cpu, cuda or cuda:N")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {device!r} requested but CUDA is not available")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"device {device!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
+    return dev

@@ -71,7 +71,7 @@ def test_compile_and_bf16_modes(capsys):
 def test_int8_mode_quantises_the_linear_layers(tmp_path, capsys):
     from torch import nn
 
-    from flashsr.bench import quantize_linear
+    from flashsr.flops import quantize_linear
     from flashsr.models import create_model
 
     model = create_model("flash_tiny").eval()

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from flashsr.cli import main
-from flashsr.demo import BASELINES
+from flashsr.models.interpolate import BASELINES
 from flashsr.models.pretrained import default_model, shipped_models, weights_path
 from flashsr.models.factory import read_meta
 

@@ -48,7 +48,7 @@ def _timed_product_gflops(dtype: torch.dtype, n: int, repeats: int) -> float:
     for int8 a dynamically quantised linear layer applied to ``a``."""
     import time
 
-    from flashsr.bench import quantize_linear
+    from flashsr.flops import quantize_linear
 
     gen = torch.Generator().manual_seed(1)
     a = torch.randn(n, n, generator=gen)

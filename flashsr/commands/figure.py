@@ -18,7 +18,8 @@ import torch
 from flashsr.commands._errors import (UsageError, check_at_least, check_columns, check_device, check_input,
                                       check_out_file, first_line, load_capture, load_sensor)
 from flashsr.data.dataset import load_range_image
-from flashsr.evaluate import load_upsamplers, predict
+from flashsr.commands.evaluate import load_upsamplers
+from flashsr.evaluate import predict
 from flashsr.io import same_file
 from flashsr.metrics import PROTOCOLS, evaluate_frame
 from flashsr.models.mc_dropout import dropout_layers

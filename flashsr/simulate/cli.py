@@ -8,6 +8,9 @@ Re-running into the same folder resumes: with the same arguments (``simulation.j
 written completely are skipped and the rest written; with different arguments it refuses (exit 2) and writes
 nothing. Every ``--set`` value is checked against its field's type before anything is written. Exit codes: 0
 done, 2 refused, 130 interrupted (finished frames are kept; rerun to resume).
+
+The one verb outside :mod:`flashsr.commands`: training writes its simulated data set by running this verb
+(:func:`flashsr.train.loop.simulate_data`), so it sits beside the simulator and imports only from below it.
 """
 from __future__ import annotations
 
@@ -24,6 +27,8 @@ import yaml
 from tqdm import tqdm
 
 from flashsr import __version__
+from flashsr.checks import check_at_least, check_out_dir, load_sensor
+from flashsr.errors import UsageError
 from flashsr.io import atomic_write, write_scan, write_text_atomic
 from flashsr.odometry import kitti_poses_text
 from flashsr.sensors import get_sensor
@@ -145,8 +150,6 @@ def _kitti_poses(poses: list[np.ndarray]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Simulate ``args.sequences`` x ``args.frames`` scans into ``args.out``; returns the exit code."""
-    from flashsr.commands._errors import UsageError, check_at_least, check_out_dir, load_sensor
-
     out = Path(args.out)
     check_at_least("--frames", args.frames, 1)
     check_at_least("--sequences", args.sequences, 1)

@@ -314,7 +314,8 @@ def train(cfg: Config, resume: bool = False) -> dict[str, Any]:
     no batches) or that diverged (non-finite loss; the last good checkpoint is kept), :class:`ConfigError` for a
     ``train.device`` this machine does not have.
     """
-    from flashsr.bench import keep_freed_memory, parse_device
+    from flashsr.bench import keep_freed_memory
+    from flashsr.hardware import parse_device
 
     if cfg.train.device != "auto":
         try:

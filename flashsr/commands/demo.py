@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from flashsr.cli import dispatch
+from flashsr.commands._errors import check_at_least, check_out_dir, load_upsampler
 from flashsr.data.layouts import find_scans, real_data_root
 from flashsr.errors import WorkError
 from flashsr.models.interpolate import BASELINES
@@ -30,8 +32,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _step(title: str, argv: list[str]) -> None:
     """Run one verb; its errors propagate (as they would from the verb itself), a failing exit code too."""
-    from flashsr.cli import dispatch
-
     print(f"\n== {title}\n$ flashsr {' '.join(argv)}", flush=True)
     code = dispatch(argv)
     if code:
@@ -39,8 +39,6 @@ def _step(title: str, argv: list[str]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from flashsr.commands._errors import check_at_least, check_out_dir, load_upsampler
-
     out, model = Path(args.out), args.model or default_model()
     check_at_least("--frames", args.frames, 1)
     check_out_dir(out)
