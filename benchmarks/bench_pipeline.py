@@ -24,7 +24,7 @@ import torch
 
 from flashsr.bench import keep_freed_memory
 from flashsr.data import real_data_root
-from flashsr.infer import Upsampler
+from flashsr.infer import Upsampler, keep_rows
 from flashsr.io import read_scan
 from flashsr.projection import project
 
@@ -46,7 +46,7 @@ def stage_times(up: Upsampler, files: list, rounds: int) -> dict[str, float]:
     for _ in range(rounds):
         for f in files:
             points = timed("read", read_scan, f)
-            low = timed("thin", up.keep_beams, points, sensor, 4)
+            low = timed("thin", keep_rows, points, sensor, 4)
             image = timed("project", lambda: project(low, low_sensor).range[None])
             raw, _ = timed("model", up.predict_raw, torch.from_numpy(image))
             pred = timed("finish", up.finish, image, raw)
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
         lows = []
         for f in files:
             lows.append(Path(tmp.name) / f.name)
-            first.keep_beams(read_scan(f), first.sensor, 4).tofile(lows[-1])
+            keep_rows(read_scan(f), first.sensor, 4).tofile(lows[-1])
         files, thin = lows, {}
     if args.compile:
         ups = {m: up.compile() for m, up in ups.items()}

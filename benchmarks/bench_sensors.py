@@ -21,7 +21,7 @@ import torch
 
 from flashsr.bench import keep_freed_memory
 from flashsr.data import real_data_root
-from flashsr.infer import Upsampler
+from flashsr.infer import Upsampler, keep_rows
 from flashsr.sources import open_capture
 
 REAL = real_data_root()
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> None:
                 t = time.perf_counter()
                 up.upsample(pts, drop_beams=drop)
                 run.append((time.perf_counter() - t) * 1e3)
-        points_in = statistics.median(len(up.keep_beams(f, up.sensor, drop)) if drop else len(f) for f in frames)
+        points_in = statistics.median(len(keep_rows(f, up.sensor, drop, up.offset)) if drop else len(f) for f in frames)
         d, u = statistics.median(decode), statistics.median(run)
         print(f"| {model} | {capture_path.split('/')[-1]} | {up.sensor.beams // up.factor} | {points_in:,.0f} | "
               f"{d:.1f} | {u:.1f} | {d + u:.1f} | {'yes' if d + u < 100 else 'no'} |")

@@ -63,7 +63,7 @@ def check_out_dir(out: Path) -> None:
         if not _writable(out):
             raise UsageError(f"--out {out}: is not writable")
         return
-    _check_parents("--out", out)
+    check_parents("--out", out)
 
 
 def _writable(folder: Path) -> bool:
@@ -71,7 +71,7 @@ def _writable(folder: Path) -> bool:
     return os.access(folder, os.W_OK | os.X_OK)
 
 
-def _check_parents(option: str, out: Path) -> None:
+def check_parents(option: str, out: Path) -> None:
     """Refuse an output whose nearest existing parent is a file, or a folder this user cannot write."""
     for parent in out.parents:
         if parent.exists():
@@ -98,7 +98,7 @@ def check_out_file(option: str, out: Path, overwrite: bool = True) -> None:
         raise UsageError(f"{option} {out}: is a folder; give a file name")
     if out.exists() and not overwrite:
         raise UsageError(f"{option} {out}: exists; pass --overwrite to replace it")
-    _check_parents(option, out)
+    check_parents(option, out)
 
 
 def check_not_input(option: str, out: Path, inputs: "dict[str, str | Path | None]") -> None:

@@ -139,8 +139,14 @@ def first_line(e: BaseException, *, sentence: bool = False) -> str:
     """The first line of an exception's message (``KeyError`` without its quotes), else its type name: the one
     helper every layer uses to quote a cause. A line ending in ``:`` heads the details below it (``ERROR: Critical
     Metadata Issues Exist:`` then one issue a line), so it is joined with the next one: the line says what, not
-    just that. ``sentence``: only up to its first ``". "`` (torch's load errors run to a paragraph on one line)."""
-    text = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)
+    just that. An exception of several arguments without a message of its own reads as them joined by spaces, not
+    as a tuple. ``sentence``: only up to its first ``". "`` (torch's load errors run to a paragraph on one line)."""
+    if isinstance(e, KeyError) and e.args:
+        text = str(e.args[0])
+    elif len(e.args) > 1 and type(e).__str__ is BaseException.__str__:
+        text = " ".join(str(a) for a in e.args)
+    else:
+        text = str(e)
     lines = [line.strip() for line in text.splitlines() if line.strip()]
     if not lines:
         return type(e).__name__

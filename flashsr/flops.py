@@ -1,5 +1,5 @@
 """Floating-point work of a model and this machine's matrix-product peak, for the efficiency columns of
-``flashsr benchmark``.
+``flashsr benchmark``; and the int8 kernel both time (:func:`quantize_linear`, the benchmark's ``int8`` mode).
 
 What counts: the multiply-adds (2 FLOPs each) of matrix products (``mm``, ``bmm``, ``addmm``, ``baddbmm``, and
 ``matmul``/``linear`` as they dispatch to them), convolutions and transposed convolutions, and fused attention, as

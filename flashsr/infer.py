@@ -48,7 +48,7 @@ import torch
 from torch import nn
 
 from flashsr.confidence import BEYOND, DEFAULT_TABLE, ConfidenceTable, bracket_kind, departs_from
-from flashsr.errors import UsageError
+from flashsr.errors import UsageError, first_line
 from flashsr.io import ScanFileError
 from flashsr.models import create_model, is_learned, list_models, load_model, read_meta
 from flashsr.models.interpolate import BASELINES
@@ -56,7 +56,7 @@ from flashsr.models.mc_dropout import mc_filter, mc_predict
 from flashsr.models.pretrained import shipped_models, weights_path
 from flashsr.projection import (check_encoding, check_sensor_fit, clip_range, from_network, point_rows, project,
                                 to_network, unproject)
-from flashsr.sensors import DEFAULT_SENSOR, Sensor, get_sensor, sensor_from_dict
+from flashsr.sensors import DEFAULT_SENSOR, Sensor, check_factor_offset, get_sensor, sensor_from_dict
 from flashsr.surface import edge_pixels
 
 #: Keys that only an official FLASH state dict has (TULIP's has neither).
@@ -74,12 +74,6 @@ class CheckpointError(UsageError, ValueError):
 
 class SensorMismatch(UsageError, ValueError):
     """A checkpoint asked to up-sample for a sensor other than the one it was trained for."""
-
-
-def _reason(e: BaseException) -> str:
-    """The first sentence of ``e``'s message (torch's load errors run to a paragraph), else its type name."""
-    text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-    return text.split(". ", 1)[0]
 
 
 def check_range(valid_range: tuple[float, float]) -> tuple[float, float]:
@@ -257,8 +251,7 @@ class Upsampler:
         self.edge_filter = edge_filter
         self._compiled: nn.Module | None = None
         self._interpolation: nn.Module | None = None
-        if not 0 <= offset < self.factor:
-            raise ValueError(f"need 0 <= offset < factor, got offset={offset}, factor={self.factor}")
+        check_factor_offset(self.factor, offset)
 
     @property
     def keep(self) -> "str | float":
@@ -302,7 +295,7 @@ class Upsampler:
         try:
             return self._compiled(x)
         except Exception as e:  # noqa: BLE001 - inductor's errors have no common base; eager gives any real error
-            warnings.warn(f"torch.compile failed, running the model eagerly: {str(e).strip().splitlines()[0]}")
+            warnings.warn(f"torch.compile failed, running the model eagerly: {first_line(e)}")
             self._compiled = None
             return self.model(x)
 
@@ -344,14 +337,16 @@ class Upsampler:
             try:
                 model, meta = load_model(path, device=str(device))
             except Exception as e:  # safetensors' SafetensorError, bad metadata, a state dict that does not fit
-                raise CheckpointError(f"{path}: not a readable flashsr checkpoint ({_reason(e)})") from None
+                reason = first_line(e, sentence=True)
+                raise CheckpointError(f"{path}: not a readable flashsr checkpoint ({reason})") from None
             if "sensor" not in meta:
                 raise CheckpointError(f"{path}: no 'sensor' in its metadata (the sensor the model was trained "
                                       "for); not a checkpoint written by flashsr train")
             try:
                 trained = sensor_from_dict(meta["sensor"])
             except (TypeError, ValueError) as e:
-                raise CheckpointError(f"{path}: bad 'sensor' in its metadata ({_reason(e)})") from None
+                reason = first_line(e, sentence=True)
+                raise CheckpointError(f"{path}: bad 'sensor' in its metadata ({reason})") from None
             window = meta.get("range_window")
             if sensor is not None:
                 check_trained_sensor(trained, get_sensor(sensor), str(path))
@@ -364,7 +359,7 @@ class Upsampler:
             checkpoint = read_checkpoint(path)
         except Exception as e:  # torch.load raises many types: unpickling refused, not a zip, truncated, ...
             raise CheckpointError(f"{path}: not a safetensors file and not an official checkpoint that loads "
-                                  f"with weights_only=True ({_reason(e)})") from None
+                                  f"with weights_only=True ({first_line(e, sentence=True)})") from None
         family = family or official_family(checkpoint.get("model", checkpoint))
         if sensor is not None:
             check_trained_sensor(get_sensor(DEFAULT_SENSOR), get_sensor(sensor), str(path))
@@ -495,12 +490,6 @@ class Upsampler:
         return pred[0] if np.ndim(low_m) == 2 else pred
 
     # --- point clouds ------------------------------------------------------------------------------------------
-
-    def keep_beams(self, points: np.ndarray, sensor: Sensor, k: int) -> np.ndarray:
-        """Points of a high-res scan whose ``sensor`` row is in ``offset::k`` (a simulated low-res scan)."""
-        if k != self.factor:
-            raise ValueError(f"drop_beams={k} but the model up-samples by {self.factor}")
-        return keep_rows(points, sensor, k, self.offset)
 
     def upsample_batch(self, frames: Sequence[np.ndarray], *, sensor: "Sensor | str | dict | None" = None,
                        drop_beams: int | None = None, mc_samples: int = 0, max_rel_std: float = 0.03,

@@ -32,9 +32,6 @@ class ScanFileError(ValueError):
         super().__init__(f"{path}: {problem}")
         self.path, self.problem = Path(path), problem
 
-    def __reduce__(self):  # so that it crosses from a worker process (flashsr.parallel) intact
-        return type(self), (self.path, self.problem)
-
 
 def scan_suffix(path: "str | Path") -> str:
     """The scan format of ``path``: ``.pcd.bin``, ``.bin``, ``.npy``, ``.pcd`` or ``.ply``."""

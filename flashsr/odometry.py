@@ -18,7 +18,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from flashsr.errors import UsageError
+from flashsr.errors import UsageError, first_line
 
 
 class PosesError(UsageError, ValueError):
@@ -32,7 +32,7 @@ def read_kitti_poses(path: "str | Path") -> np.ndarray:
         rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
         values = np.array(rows, dtype=np.float64)
     except (OSError, ValueError) as e:
-        raise PosesError(f"{path}: not a KITTI pose file ({str(e).splitlines()[0]})") from None
+        raise PosesError(f"{path}: not a KITTI pose file ({first_line(e)})") from None
     if values.ndim != 2 or values.shape[1] != 12 or not len(values):
         raise PosesError(f"{path}: not a KITTI pose file (need lines of 12 numbers, got shape {values.shape})")
     if not np.isfinite(values).all():

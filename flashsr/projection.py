@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from flashsr.io import ScanFileError
-from flashsr.sensors import Sensor
+from flashsr.sensors import Sensor, check_factor_offset
 
 Array = TypeVar("Array", np.ndarray, torch.Tensor)
 
@@ -299,10 +299,7 @@ def unproject(range_image: Array, sensor: Sensor, *, keep_empty: bool = False) -
 
 def downsample(image: Array, factor: int = 4, offset: int = 0) -> Array:
     """Keep rows ``offset::factor`` of ``(..., H, W)`` (beam down-sampling; TULIP uses rows 0, 4, ..., 60)."""
-    if factor < 1 or not 0 <= offset < factor:
-        raise ValueError(f"need factor >= 1 and 0 <= offset < factor, got factor={factor}, offset={offset}")
-    if image.shape[-2] % factor:
-        raise ValueError(f"image height {image.shape[-2]} is not divisible by factor {factor}")
+    check_factor_offset(factor, offset, image.shape[-2])
     return image[..., offset::factor, :]
 
 

@@ -47,6 +47,16 @@ HDL64E_KITTI_HEIGHTS = (
 )
 
 
+def check_factor_offset(factor: int, offset: int = 0, height: int | None = None) -> None:
+    """``ValueError`` unless rows ``offset::factor`` are a beam down-sampling: ``factor >= 1`` and ``0 <= offset <
+    factor``, and with ``height``, ``factor`` dividing those ``height`` rows. The one check of every layer that
+    keeps or predicts rows (sensors, projection, surface classes, :class:`~flashsr.infer.Upsampler`)."""
+    if factor < 1 or not 0 <= offset < factor:
+        raise ValueError(f"need factor >= 1 and 0 <= offset < factor, got factor={factor}, offset={offset}")
+    if height is not None and height % factor:
+        raise ValueError(f"image height {height} is not divisible by factor {factor}")
+
+
 @dataclass(frozen=True)
 class Sensor:
     """A rotating LiDAR and its range-image layout.
@@ -164,8 +174,7 @@ class Sensor:
 
     def low_res(self, factor: int, offset: int = 0) -> "Sensor":
         """The sensor made of rows ``offset::factor`` (what beam down-sampling keeps), as a new Sensor."""
-        if factor < 1 or not 0 <= offset < factor:
-            raise ValueError(f"need factor >= 1 and 0 <= offset < factor, got {factor}, {offset}")
+        check_factor_offset(factor, offset)
         elev = self.row_elevations_deg()[offset::factor]
         heights = self.row_heights_m()[offset::factor]
         return dataclasses.replace(
@@ -179,8 +188,7 @@ class Sensor:
         up-sampler of that factor predicts from this sensor's scans; the inverse of :meth:`low_res`): elevations
         linear between measured rows and extrapolated past the first and last one, emitter heights of the
         nearest measured row."""
-        if factor < 1 or not 0 <= offset < factor:
-            raise ValueError(f"need factor >= 1 and 0 <= offset < factor, got {factor}, {offset}")
+        check_factor_offset(factor, offset)
         rows = self.row_elevations_deg()
         if len(rows) < 2:
             raise ValueError(f"sensor {self.name!r} has {len(rows)} beam; up-sampling needs at least 2")

@@ -43,6 +43,7 @@ import torch
 
 from flashsr.metrics import RANGE_WINDOW, undefined_metric
 from flashsr.projection import clip_range
+from flashsr.sensors import check_factor_offset
 
 #: Relative jump ``|r_a - r_b| / min(r_a, r_b)`` below which a pixel is ``smooth``.
 SMOOTH_MAX = 0.02
@@ -69,9 +70,7 @@ def _numpy(a) -> np.ndarray:
 def _check_rows(shape: tuple[int, ...], factor: int, offset: int) -> None:
     if len(shape) != 2:
         raise ValueError(f"range image must be (H, W), got shape {shape}")
-    if factor < 1 or not 0 <= offset < factor or shape[0] % factor:
-        raise ValueError(f"need factor >= 1 dividing the {shape[0]} rows and 0 <= offset < factor, "
-                         f"got factor={factor}, offset={offset}")
+    check_factor_offset(factor, offset, shape[0])
 
 
 def bracket_jump(measured_m) -> np.ndarray:

@@ -337,6 +337,25 @@ def test_upsample_into_a_read_only_folder_is_refused_before_any_work(workspace, 
         ro.chmod(0o755)
 
 
+def test_project_into_a_read_only_folder_is_refused(workspace, capsys, monkeypatch):
+    """--out a file in a folder this user cannot write: exit 2 naming the folder (the output-path check every verb
+    shares), not a failed write (exit 1). As root, ``os.access`` answers as the bits say for another user."""
+    ro = workspace / "readonly"
+    ro.mkdir()
+    ro.chmod(0o555)
+    if os.access(ro, os.W_OK):
+        real_access = os.access
+        monkeypatch.setattr(os, "access", lambda path, mode, **kw: (
+            not mode & os.W_OK if Path(path).resolve() == ro.resolve() else real_access(path, mode, **kw)))
+    try:
+        before = snapshot(workspace)
+        rc, out, err = run_cli(["project", "scan.bin", "--out", "readonly/x.npy"], capsys)
+        assert rc == 2 and err.splitlines() == ["error: --out readonly/x.npy: readonly is not writable"], (rc, err)
+        assert snapshot(workspace) == before
+    finally:
+        ro.chmod(0o755)
+
+
 def test_prepare_corrupt_scans_fail_the_work(workspace, capsys):
     """Exit 1 when scans fail during the work: the others are written, one stderr line points at the report."""
     (workspace / "data" / "drive1" / "000001.bin").write_bytes(b"\x00" * 10)
@@ -441,6 +460,20 @@ def test_simulate_refused_set_leaves_nothing_for_the_corrected_retry(workspace, 
     assert rc == 2 and not (workspace / "s").exists(), err
     rc, out, err = run_cli(SIMULATE + ["--sequences", "1", "--set", "street_width_m=12"], capsys)
     assert rc == 0 and "written 1 scans" in out, err
+
+
+def test_first_line_is_the_one_cause_helper():
+    """The one helper that quotes a cause (errors.first_line): a first sentence where asked (torch's paragraphs),
+    several arguments joined as words rather than a tuple, a KeyError without quotes, a header joined with its
+    first detail."""
+    from flashsr.errors import first_line
+
+    assert first_line(RuntimeError("Weights only load failed. Re-running it may work.\nmore"), sentence=True) \
+        == "Weights only load failed"
+    assert first_line(Exception("truncated", "at byte 12")) == "truncated at byte 12"
+    assert first_line(OSError(2, "No such file or directory")) == "[Errno 2] No such file or directory"
+    assert first_line(KeyError("beams")) == "beams" and first_line(ValueError()) == "ValueError"
+    assert first_line(ValueError("Issues:\n  bad serial\n  bad mode")) == "Issues: bad serial"
 
 
 def test_debug_prints_the_traceback_too(workspace, capsys, monkeypatch):

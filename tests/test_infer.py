@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from flashsr.infer import Upsampler, official_family
+from flashsr.infer import Upsampler, keep_rows, official_family
 from flashsr.projection import project
 from flashsr.sensors import get_sensor
 
@@ -34,7 +34,7 @@ def test_bicubic_drop_beams_gives_4x_returns_and_keeps_input(kitti_scan):
     up = Upsampler.from_name("bicubic")
     up.valid_range = (2.0, 80.0)  # the TULIP/FLASH window
     out = up.upsample(kitti_scan, drop_beams=4, keep="all")
-    kept = up.keep_beams(kitti_scan, SENSOR, 4)
+    kept = keep_rows(kitti_scan, SENSOR, 4)
     assert 0.2 * len(kitti_scan) < len(kept) < 0.3 * len(kitti_scan)
     new = _check_output(up, kept, out)
     # "4x" counts returns at the network's resolution: KITTI has ~1.8 points per 1024-column pixel, so the cloud
@@ -47,14 +47,14 @@ def test_bicubic_drop_beams_gives_4x_returns_and_keeps_input(kitti_scan):
 
 def test_low_res_input_equals_drop_beams_path(kitti_scan):
     up = Upsampler.from_name("bilinear")
-    kept = up.keep_beams(kitti_scan, SENSOR, 4)
+    kept = keep_rows(kitti_scan, SENSOR, 4)
     assert np.array_equal(up.upsample(kept), up.upsample(kitti_scan, drop_beams=4))
 
 
 def test_tiny_model_keeps_input_bit_exactly(kitti_scan):
     up = Upsampler.from_name("flash_tiny", random_weights=True)
     out = up.upsample(kitti_scan, drop_beams=4)
-    _check_output(up, up.keep_beams(kitti_scan, SENSOR, 4), out)
+    _check_output(up, keep_rows(kitti_scan, SENSOR, 4), out)
 
 
 def test_upsample_image_copies_measured_rows_and_clips():
@@ -82,7 +82,7 @@ def test_batches_match_single_frames(kitti_scan):
 
 def test_mc_dropout_filters_uncertain_points_and_returns_std(kitti_scan):
     up = Upsampler.from_name("lidarsr_tiny", random_weights=True)
-    kept = up.keep_beams(kitti_scan, SENSOR, 4)
+    kept = keep_rows(kitti_scan, SENSOR, 4)
     torch.manual_seed(0)
     out = up.upsample(kept, mc_samples=4, max_rel_std=0.03, with_std=True)
     assert out.shape[1] == kept.shape[1] + 2  # the std, then the confidence
@@ -165,7 +165,7 @@ def test_native_azimuth_resolution_gives_about_four_times_the_points(real_data):
     pts = np.fromfile(real_data / "kitti-hdl64" / "kitti_raw_seqA_0000000000.bin", np.float32).reshape(-1, 4)
     wide = dataclasses.replace(get_sensor("kitti-tulip"), name="kitti-tulip-2048", width=2048)
     up = Upsampler.load("bicubic", sensor=wide.to_dict())
-    kept = up.keep_beams(pts, wide, 4)
+    kept = keep_rows(pts, wide, 4)
     out = up.upsample(pts, drop_beams=4, keep="all")
     assert 3.4 < len(out) / len(kept) < 4.5
     assert np.array_equal(out[: len(kept), :4], kept)  # the measured points come first, bit-exactly

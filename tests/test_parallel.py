@@ -1,7 +1,6 @@
 """flashsr.parallel, and the --workers paths of evaluate and upsample: same results as in one thread (with 3
 threads, on a sensor with beam heights, over 13 frames)."""
 import hashlib
-import pickle
 import shutil
 from pathlib import Path
 
@@ -17,11 +16,6 @@ def _square_or_fail(x: int) -> int:
     if x == 3:
         raise ScanFileError(Path(f"scan{x}.bin"), "bad scan")
     return x * x
-
-
-def test_scan_file_errors_pickle_with_their_path_and_message():
-    e = pickle.loads(pickle.dumps(ScanFileError(Path("a.bin"), "bad scan")))
-    assert type(e) is ScanFileError and e.path == Path("a.bin") and str(e) == "a.bin: bad scan"
 
 
 @pytest.mark.parametrize("workers", [0, 2])

@@ -64,3 +64,23 @@ def test_high_res_is_the_inverse_of_low_res():
             low = dense.low_res(4, offset)
             assert np.allclose(low.row_elevations_deg(), sensor.row_elevations_deg())
             assert np.allclose(low.row_heights_m(), sensor.row_heights_m())
+
+
+def test_one_factor_offset_check_in_every_layer():
+    """Sensors, projection, surface classes and the Upsampler refuse rows ``offset::factor`` that are no beam
+    down-sampling with the same words (one check, :func:`flashsr.sensors.check_factor_offset`)."""
+    from flashsr.infer import Upsampler
+    from flashsr.projection import downsample
+    from flashsr.surface import surface_classes
+
+    sensor, image = get_sensor("kitti-tulip"), np.ones((64, 8), np.float32)
+    message = "need factor >= 1 and 0 <= offset < factor, got factor=4, offset=4"
+    for refused in (lambda: sensor.low_res(4, 4), lambda: sensor.high_res(4, 4), lambda: downsample(image, 4, 4),
+                    lambda: surface_classes(image, 4, 4),
+                    lambda: Upsampler(Upsampler.from_name("bicubic").model, sensor=sensor, offset=4)):
+        with pytest.raises(ValueError) as e:
+            refused()
+        assert str(e.value) == message
+    for refused in (lambda: downsample(image[:63], 4), lambda: surface_classes(image[:63], 4)):
+        with pytest.raises(ValueError, match="^image height 63 is not divisible by factor 4$"):
+            refused()

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from flashsr.cli import main
-from flashsr.infer import Upsampler
+from flashsr.infer import keep_rows
 from flashsr.io import read_scan
 from flashsr.models import create_model
 from flashsr.sensors import get_sensor
@@ -48,7 +48,7 @@ def test_folder_with_corrupt_files(scans, tmp_path, capsys):
     written = sorted(p.relative_to(out) for p in out.rglob("*.bin"))
     assert [str(p) for p in written] == [f"{DRIVE}/kitti_raw_seqA_000000000{i}.bin" for i in range(2)]
     src = read_scan(scans / DRIVE / "kitti_raw_seqA_0000000000.bin")
-    kept = Upsampler.from_name("bicubic").keep_beams(src, get_sensor("kitti-tulip"), 4)
+    kept = keep_rows(src, get_sensor("kitti-tulip"), 4)
     res = read_scan(out / written[0])
     assert res[:len(kept)].tobytes() == kept.tobytes()  # measured points first, bit-exactly
     # 3 predicted per low-res pixel, ~1.8 input points per pixel; the default policy emits the confident ones

@@ -13,7 +13,8 @@ from typing import TYPE_CHECKING, Iterator
 
 # the verbs import these from here, beside the loaders below
 from flashsr.checks import (SCAN_FORMATS, check_at_least, check_columns, check_device, check_input,  # noqa: F401
-                            check_not_input, check_out_dir, check_out_file, check_results_dir, load_sensor)
+                            check_not_input, check_out_dir, check_out_file, check_parents, check_results_dir,
+                            load_sensor)
 from flashsr.errors import UsageError, WorkError, first_line, one_line  # noqa: F401
 
 if TYPE_CHECKING:

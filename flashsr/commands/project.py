@@ -1,13 +1,15 @@
 """``flashsr project SCAN --out FILE``: a scan as a range image (.npy metres, or .png picture).
 
 Exit codes: 0 written; 2 refused, nothing written (missing or unreadable scan, not a scan file, bad sensor, an
-output that exists without ``--overwrite``, is the input or is a folder); 1 the write failed. Errors are one line
+output that exists without ``--overwrite``, is the input, is a folder or lies under a file or in a folder this
+user cannot write); 1 the write failed. Errors are one line
 on stderr (:mod:`flashsr.errors`).
 """
 import argparse
 from pathlib import Path
 
-from flashsr.commands._errors import UsageError, WorkError, check_columns, check_input, first_line, load_sensor
+from flashsr.commands._errors import (UsageError, WorkError, check_columns, check_input, check_parents, first_line,
+                                      load_sensor)
 from flashsr.data.dataset import load_range_image
 from flashsr.io import atomic_write, same_file
 from flashsr.sensors import DEFAULT_SENSOR
@@ -34,11 +36,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {out}: unknown output format {out.suffix or '(none)'!r}; use .npy or .png")
     if out.exists() and not args.overwrite:
         raise UsageError(f"{out}: exists; pass --overwrite to replace")
-    for parent in out.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise UsageError(f"--out {out}: {parent} is not a folder")
-            break
+    check_parents("--out", out)
     check_columns(args.columns)
     sensor = load_sensor(args.sensor)
     try:

@@ -70,6 +70,7 @@ from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 from rosbags.rosbag2 import Writer as Ros2Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from flashsr.errors import first_line as _reason
 from flashsr.io import ScanFileError, point_records, same_path
 from flashsr.sources.driver_fields import DenseCloud, organise
 from flashsr.sensors import Sensor, get_sensor
@@ -219,11 +220,6 @@ def _read(root: Path, items: Iterator) -> Iterator:
         yield from items
     except _READ_ERRORS as e:
         raise BagError(root, f"corrupt or truncated bag ({_reason(e)})") from None
-
-
-def _reason(e: BaseException) -> str:
-    text = " ".join(str(a) for a in e.args) if e.args else ""
-    return text.strip().splitlines()[0] if text.strip() else type(e).__name__
 
 
 def list_topics(path: "str | Path") -> dict[str, str]:
