@@ -2,7 +2,8 @@
 
 - every import points down the layers of :data:`LAYERS` or stays in its layer (never up), at the granularity of
   *units* (a top-level module, or a sub-package with all its modules);
-- no circle: no strongly connected component of more than one module in the graph of module imports;
+- no circle: no strongly connected component of more than one module in the graph of module imports (those that
+  run: an import under ``if TYPE_CHECKING:`` never does);
 - every command-line verb lives in ``flashsr/commands/`` (the top layer), so that no library module imports it.
 """
 from __future__ import annotations
@@ -52,12 +53,22 @@ def unit(module: str) -> str:
     return parts[1] if len(parts) > 1 else "__init__"
 
 
-def imported(module: str, path: Path) -> set[str]:
+def _typing_only(tree: ast.Module) -> set[int]:
+    """Ids of the import nodes under ``if TYPE_CHECKING:`` (annotations only: never run)."""
+    return {id(n) for block in ast.walk(tree) if isinstance(block, ast.If) and ast.unparse(block.test) in
+            ("TYPE_CHECKING", "typing.TYPE_CHECKING") for stmt in block.body for n in ast.walk(stmt)}
+
+
+def imported(module: str, path: Path, *, typing: bool = True) -> set[str]:
     """The flashsr modules ``module`` imports anywhere in its file (``from a import b`` names module ``a.b`` where
-    that is a module, else ``a``)."""
+    that is a module, else ``a``); ``typing=False``: without those under ``if TYPE_CHECKING:``."""
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    tree = ast.parse(path.read_text(), str(path))
+    skip = set() if typing else _typing_only(tree)
     out = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    for node in ast.walk(tree):
+        if id(node) in skip:
+            continue
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom):
@@ -66,10 +77,13 @@ def imported(module: str, path: Path) -> set[str]:
                 anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
                 base = ".".join(anchor + ([node.module] if node.module else []))
             out |= {f"{base}.{a.name}" if f"{base}.{a.name}" in MODULES else base for a in node.names}
-    return {m for m in out if m == "flashsr" or m.startswith("flashsr.")}
+    return {m for m in out if (m == "flashsr" or m.startswith("flashsr.")) and m != module}
 
 
-GRAPH = {m: {t for t in imported(m, f) if t != m} for m, f in MODULES.items()}
+#: Every import, for the layer rule (an annotation naming a type from above points up too) ...
+GRAPH = {m: imported(m, f) for m, f in MODULES.items()}
+#: ... and those that run, for circles (a ``TYPE_CHECKING`` import is how a module names a type that imports it).
+RUNTIME_GRAPH = {m: imported(m, f, typing=False) for m, f in MODULES.items()}
 
 
 def circles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -128,14 +142,8 @@ def test_no_import_points_up() -> None:
     assert not up, f"{len(up)} import(s) point up:\n" + "\n".join(up)
 
 
-#: Circles known and left for a follow-up: ``sources/__init__`` holds the types its decoders import (``Capture``,
-#: ``Rotation``, ``DecodeStats``, ``CaptureError``) and opens the decoders lazily; the cure is those types in a module
-#: of their own, once the capture paths' rework (another branch) has landed. Nothing may join this list.
-KNOWN_CIRCLES = [["flashsr.sources", "flashsr.sources.assembly", "flashsr.sources.ouster", "flashsr.sources.velodyne"]]
-
-
 def test_no_circles() -> None:
-    found = [c for c in circles(GRAPH) if c not in KNOWN_CIRCLES]
+    found = circles(RUNTIME_GRAPH)
     assert not found, f"{len(found)} circle(s):\n" + "\n".join(" <-> ".join(c) for c in found)
 
 

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from flashsr.sources import DecodeStats
+    from flashsr.sources.capture import DecodeStats
 
 #: Least share of its turn a rotation must cover to be published.
 MIN_COVERAGE = 0.95

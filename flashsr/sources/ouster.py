@@ -22,7 +22,7 @@ import numpy as np
 
 from flashsr.errors import first_line
 from flashsr.sensors import Sensor
-from flashsr.sources import Capture, CaptureError, DecodeStats, Rotation
+from flashsr.sources.capture import Capture, CaptureError, DecodeStats, Rotation
 from flashsr.sources.assembly import Assembler
 
 #: Range the flashsr sensor of a product line keeps, metres: above the datasheet maximum range (OS0 100 m,

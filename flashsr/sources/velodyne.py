@@ -31,7 +31,7 @@ from typing import Callable, Iterable, Iterator
 import numpy as np
 
 from flashsr.sensors import Sensor, get_sensor
-from flashsr.sources import Capture, DecodeStats, Rotation
+from flashsr.sources.capture import Capture, DecodeStats, Rotation
 from flashsr.sources.assembly import Assembler
 
 PACKET_SIZE = 1206
