@@ -1,4 +1,5 @@
-"""Latency of models and run modes, interleaved in one process (SPEC 5, Table III).
+"""Latency of models and run modes, interleaved in one process (SPEC 5, Table III; the verb ``flashsr benchmark``:
+:mod:`flashsr.commands.benchmark`).
 
 Method:
 

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from flashsr.bench import MODES, benchmark, format_report
-from flashsr.checks import check_out_file
+from flashsr.commands._errors import check_out_file
 from flashsr.errors import UsageError, WorkError
 from flashsr.io import write_text_atomic
 
