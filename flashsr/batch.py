@@ -18,12 +18,13 @@ relative structure is mirrored under ``outdir``; a file given directly goes to `
 from __future__ import annotations
 
 import os
+import re
 from collections import Counter, deque
 from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from functools import partial
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -33,7 +34,7 @@ from flashsr.errors import WorkError
 from flashsr.io import ScanFileError, is_scan_file, output_name, read_scan, remove_stale_temps, write_scan
 from flashsr.parallel import lookahead, prefetch, worker_pool
 from flashsr.sensors import Sensor
-from flashsr.sources import is_bag, is_capture
+from flashsr.sources import Capture, Rotation, is_bag, is_capture, rotation_name
 
 Pair = tuple[Path, Path]
 
@@ -233,3 +234,33 @@ class _Batches:
             except OSError as e:
                 raise WriteError(dst, e, self.report) from None
             self.progress(1)
+
+
+@dataclass
+class CaptureOutputs:
+    """Where the rotations of ``capture`` go: ``folder/<capture stem>_r<index><suffix>`` (``suffix`` e.g.
+    ``".bin"``). Made once per run: the temporary files a killed earlier run left for them are removed then.
+    :meth:`pending` yields the rotations still to write; those already written are counted in ``skipped`` and kept
+    (all are redone with ``overwrite``)."""
+
+    capture: Capture
+    folder: Path
+    suffix: str
+    overwrite: bool = False
+    on_message: Callable[[str], None] = print
+    skipped: int = 0
+
+    def __post_init__(self) -> None:
+        stem = output_name(self.capture.path, "")
+        remove_stale_temps([self.folder / f"{stem}{self.suffix}"], self.on_message,
+                           re.compile(re.escape(stem) + r"_r\d{6}" + re.escape(self.suffix)))
+
+    def pending(self) -> Iterator[tuple[Rotation, Path]]:
+        """``(rotation, output path)`` of each rotation to write, in capture order (a pass decodes the capture;
+        its :class:`~flashsr.sources.CaptureError` is raised here after the rotations before it)."""
+        for rot in self.capture:
+            path = self.folder / f"{rotation_name(self.capture.path, rot)}{self.suffix}"
+            if path.exists() and not self.overwrite:
+                self.skipped += 1
+                continue
+            yield rot, path

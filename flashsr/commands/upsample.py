@@ -19,7 +19,6 @@ temporary files a killed run left beside them are removed. ``--ray`` runs the sa
 (scan files, also by URI, and captures; :mod:`flashsr.fleet`, docs/fleet.md).
 """
 import argparse
-import re
 import sys
 from pathlib import Path
 
@@ -28,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from flashsr import fleet
-from flashsr.batch import BatchReport, WriteError, find_inputs, plan_outputs, upsample_files
+from flashsr.batch import BatchReport, CaptureOutputs, WriteError, find_inputs, plan_outputs, upsample_files
 from flashsr.fleet import upsample as fleet_upsample
 from flashsr.commands._errors import (UsageError, WorkError, add_amp, add_output_policy, add_threads, apply_amp,
                                       apply_output_policy, check_at_least, check_columns, check_device,
@@ -38,7 +37,7 @@ from flashsr.infer import SensorMismatch, Upsampler, kept_rows, target_sensor
 from flashsr.io import ScanFileError, output_name, remove_stale_temps, write_scan
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.sensors import Sensor
-from flashsr.sources import Capture, CaptureError, DecodeStats, is_bag, is_capture, rotation_name
+from flashsr.sources import Capture, CaptureError, DecodeStats, is_bag, is_capture
 from flashsr.sources.driver_fields import DenseCloud, dense_fields
 
 
@@ -246,12 +245,10 @@ def _upsample_capture(upsampler: Upsampler, capture: "Capture", folder: Path, ta
     """Up-sample the rotations of ``capture`` into ``folder`` (``before``: rotations the run wrote already);
     returns ``(written, skipped existing)``. A corrupt capture or a failed write ends the run (:class:`WorkError`,
     saying what was written)."""
-    stem, suffix = output_name(capture.path, ""), f".{args.format}"
-    remove_stale_temps([folder / f"{stem}{suffix}"], tqdm.write, re.compile(re.escape(stem) + r"_r\d{6}"
-                                                                            + re.escape(suffix)))
-    bar = tqdm(desc=stem, unit="rotation", disable=None)
+    outputs = CaptureOutputs(capture, folder, f".{args.format}", args.overwrite, tqdm.write)
+    bar = tqdm(desc=output_name(capture.path, ""), unit="rotation", disable=None)
     pending: list = []
-    written = skipped = 0
+    written = 0
 
     def flush() -> None:
         nonlocal written
@@ -270,11 +267,7 @@ def _upsample_capture(upsampler: Upsampler, capture: "Capture", folder: Path, ta
         pending.clear()
 
     try:
-        for rot in capture:
-            path = folder / f"{rotation_name(capture.path, rot)}{suffix}"
-            if path.exists() and not args.overwrite:
-                skipped += 1
-                continue
+        for rot, path in outputs.pending():
             pending.append((rot, path))
             if len(pending) == args.batch:
                 flush()
@@ -286,7 +279,7 @@ def _upsample_capture(upsampler: Upsampler, capture: "Capture", folder: Path, ta
         raise WorkError(f"{first_line(e)}; {_written_before(before, written)}") from None
     finally:
         bar.close()
-    return written, skipped
+    return written, outputs.skipped
 
 
 def _written_before(before: int, this: int) -> str:

@@ -16,7 +16,6 @@ decoded has its rotations before the corruption written, the other captures too,
 from __future__ import annotations
 
 import argparse
-import re
 from functools import partial
 from pathlib import Path
 from typing import Callable
@@ -25,14 +24,14 @@ import numpy as np
 from tqdm import tqdm
 
 from flashsr import fleet
-from flashsr.batch import BatchReport, WriteError, plan_outputs, upsample_files
-from flashsr.commands._errors import check_out_dir, first_line, load_sensor
-from flashsr.errors import UsageError, WorkError
+from flashsr.batch import BatchReport, CaptureOutputs, WriteError, plan_outputs, upsample_files
+from flashsr.checks import check_out_dir, load_sensor
+from flashsr.errors import UsageError, WorkError, first_line
 from flashsr.fleet import storage
 from flashsr.infer import Upsampler
-from flashsr.io import output_name, remove_stale_temps, write_scan
+from flashsr.io import write_scan
 from flashsr.sensors import Sensor
-from flashsr.sources import Capture, CaptureError, rotation_name
+from flashsr.sources import Capture, CaptureError
 
 #: ``load(args, sensor)``: the verb's model loader (``flashsr.commands.upsample._load``), run once on the driver
 #: (its checks refuse before any work) and once in each actor.
@@ -141,20 +140,14 @@ def _capture_chunks(capture: Capture, folder: Path, target: Sensor, args: argpar
                     ) -> tuple[list, int, str | None]:
     """The chunks of ``capture``'s rotations still to write (``--batch`` each), how many are there already
     (skipped), and the corruption that ended its decoding (None for a whole capture)."""
-    stem, suffix = output_name(capture.path, ""), f".{args.format}"
-    remove_stale_temps([folder / f"{stem}{suffix}"], tqdm.write,
-                       re.compile(re.escape(stem) + r"_r\d{6}" + re.escape(suffix)))
-    todo, skipped, corrupt = [], 0, None
+    outputs = CaptureOutputs(capture, folder, f".{args.format}", args.overwrite, tqdm.write)
+    todo, corrupt = [], None
     try:
-        for rot in capture:
-            path = folder / f"{rotation_name(capture.path, rot)}{suffix}"
-            if path.exists() and not args.overwrite:
-                skipped += 1
-                continue
+        for rot, path in outputs.pending():
             todo.append((str(path), rot.points))
     except CaptureError as e:
         corrupt = first_line(e)
-    return [(target, chunk) for chunk in fleet.chunked(todo, args.batch)], skipped, corrupt
+    return [(target, chunk) for chunk in fleet.chunked(todo, args.batch)], outputs.skipped, corrupt
 
 
 def upsample_captures(args: argparse.Namespace, captures: list[tuple[Capture, Path]], targets: list[Sensor],

@@ -21,8 +21,32 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Iterator, NamedTuple
 
-from flashsr.sources import (_MAX_RECORD, _NANOSECOND_MAGICS, _PCAP_MAGICS, _PCAPNG_MAGIC, CaptureError,
-                             PcapLayout)
+from flashsr.sources.capture import CaptureError
+
+_PCAP_MAGICS = {b"\xd4\xc3\xb2\xa1": "<", b"\xa1\xb2\xc3\xd4": ">", b"\x4d\x3c\xb2\xa1": "<", b"\xa1\xb2\x3c\x4d": ">"}
+_NANOSECOND_MAGICS = (b"\x4d\x3c\xb2\xa1", b"\xa1\xb2\x3c\x4d")
+_PCAPNG_MAGIC = b"\x0a\x0d\x0d\x0a"
+
+#: Largest record a pcap writer produces (libpcap's ``MAXIMUM_SNAPLEN``), bytes; a header saying more is corrupt.
+_MAX_RECORD = 262144
+
+
+class PcapLayout(NamedTuple):
+    """What :func:`pcap_layout` found in a pcap of ``size`` bytes: ``records`` whole packet records, then
+    ``corrupt_at`` (the byte offset of the first record header that is not one) or ``truncated`` (why the last
+    record is cut off), or neither for a whole file."""
+
+    records: int
+    size: int
+    corrupt_at: int | None = None
+    truncated: str | None = None
+
+    def corruption(self) -> str | None:
+        """The problem to report for a capture read up to :attr:`corrupt_at` (None where there is none)."""
+        if self.corrupt_at is None:
+            return None
+        return (f"corrupt record at byte offset {self.corrupt_at} (not a pcap record header; the "
+                f"{self.size - self.corrupt_at} bytes from there were not read)")
 
 #: Byte offset of the IP header after each link layer's header, and where that header says it is IPv4.
 _ETHERNET, _SLL, _SLL2, _NULL, _LOOP = 1, 113, 276, 0, 108
