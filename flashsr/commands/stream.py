@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Iterator
 
 from flashsr.commands._errors import (UsageError, WorkError, add_amp, add_output_policy, add_threads, apply_amp,
                                       apply_output_policy, check_at_least, check_device, check_not_input,
-                                      first_line, load_upsampler, model_threads)
+                                      check_out_file, first_line, load_upsampler, model_threads)
 from flashsr.errors import interrupted_exit_code, stop_signals
 
 if TYPE_CHECKING:
@@ -138,17 +138,14 @@ def _check_mcap(args: argparse.Namespace) -> None:
     if args.mcap is None:
         return
     out = Path(args.mcap)
-    if out.is_dir():
-        raise UsageError(f"--mcap {out}: is a folder; give a file name")
     metadata = args.metadata
     if metadata is None and args.pcap is not None:
         from flashsr.sources import find_metadata
 
         metadata = find_metadata(args.pcap)
     check_not_input("--mcap", out, {"--pcap": args.pcap, "--metadata": metadata})
-    if out.exists() and not args.overwrite:
-        raise UsageError(f"--mcap {out}: exists; pass --overwrite to replace")
-    if not out.parent.is_dir():
+    check_out_file("--mcap", out, args.overwrite)
+    if not out.parent.is_dir():  # the MCAP writer makes no folders
         raise UsageError(f"--mcap {out}: folder {out.parent} does not exist")
 
 

@@ -17,7 +17,6 @@ import contextlib
 import dataclasses
 import json
 import math
-import os
 import shutil
 import time
 import warnings
@@ -294,14 +293,6 @@ def save_epoch(out: Path, model: nn.Module, meta: dict[str, Any], state: dict[st
         ckpt.prune_epochs(out, keep_last_n)
 
 
-def _test_halt(spec: str | None, step: int) -> None:
-    """Test hook for the resume test: with ``FLASHSR_TEST_HALT_AT=STEP:FILE``, after ``STEP`` touch ``FILE`` and
-    wait to be killed."""
-    if spec and int(spec.split(":", 1)[0]) == step:
-        Path(spec.split(":", 1)[1]).touch()
-        time.sleep(3600)
-
-
 # --- the loop ------------------------------------------------------------------------------------------------------
 
 def train(cfg: Config, resume: bool = False) -> dict[str, Any]:
@@ -351,7 +342,6 @@ class _Run:
     sampler: DistributedSampler
     sensor: Sensor
     meta: dict[str, Any]  # the checkpoints' metadata, less the epoch's own
-    halt: str | None  # FLASHSR_TEST_HALT_AT (:func:`_test_halt`)
     max_steps: float = math.inf
     log: MetricsLog | None = None  # rank 0 only
     start_epoch: int = 0
@@ -432,8 +422,7 @@ def _setup(cfg: Config, resume: bool, info: DistInfo) -> _Run:
     meta = {"model": cfg.model.name, "model_kwargs": cfg.model.kwargs, "sensor": sensor.to_dict(),
             "factor": cfg.data.factor, "range_window": cfg.data.range_window, "encoding": cfg.data.encoding,
             "flashsr_version": flashsr.__version__}
-    run = _Run(cfg, info, out, raw, model, opt, scaler, autocast, train_loader, val_loader, sampler, sensor, meta,
-               halt=os.environ.get("FLASHSR_TEST_HALT_AT"))
+    run = _Run(cfg, info, out, raw, model, opt, scaler, autocast, train_loader, val_loader, sampler, sensor, meta)
     torch.manual_seed(t.seed + info.rank)
     if resume:
         _restore(run)
@@ -493,7 +482,6 @@ def _train_epoch(run: _Run, epoch: int) -> None:
             if run.log is not None:
                 run.log.write({"step": run.step, "epoch": epoch + (i + 1) / steps_per_epoch, "loss": mean_loss,
                                "lr": lr, "time": time.perf_counter() - run.t0})
-        _test_halt(run.halt, run.step)
         if run.step >= run.max_steps:
             break
     bar.close()

@@ -20,6 +20,28 @@ from conftest import tiny_config
 ENV = os.environ | {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
+#: The child's ``sitecustomize``: before the 7th optimiser step (after step 6 was taken and logged) touch the file
+#: and wait to be killed.
+HALT_AFTER_STEP_6 = """
+import time
+from pathlib import Path
+
+import flashsr.train.loop as loop
+
+_step = loop._step
+
+
+def _halting_step(run, *args, **kwargs):
+    if run.step == 6:
+        Path({halted!r}).touch()
+        time.sleep(3600)
+    return _step(run, *args, **kwargs)
+
+
+loop._step = _halting_step
+"""
+
+
 def command(cfg_path: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "flashsr.cli", "train", "--config", str(cfg_path), *extra]
 
@@ -43,8 +65,12 @@ def test_killed_run_resumes_bit_exactly(tiny_root, tmp_path):
     assert full.returncode == 0, full.stderr
 
     halted = tmp_path / "halted"  # the child touches it after step 6 (epoch 2 of 3, 4 steps per epoch), then waits
+    hook = tmp_path / "hook"
+    hook.mkdir()  # the child's sitecustomize wraps the loop's optimiser step: no test hook in the package
+    (hook / "sitecustomize.py").write_text(HALT_AFTER_STEP_6.format(halted=str(halted)))
     with open(tmp_path / "child.log", "w") as log:
-        child = subprocess.Popen(command(part_cfg), env=ENV | {"FLASHSR_TEST_HALT_AT": f"6:{halted}"},
+        child = subprocess.Popen(command(part_cfg), env=ENV | {"PYTHONPATH": os.pathsep.join(
+                                     [str(hook), *filter(None, [os.environ.get("PYTHONPATH")])])},
                                  stdout=log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 300
         while not halted.exists() and child.poll() is None and time.monotonic() < deadline:
