@@ -134,16 +134,15 @@ def test_a_rerun_after_the_driver_was_killed_resumes(scans, one_machine, tmp_pat
     finally:
         os.killpg(driver.pid, signal.SIGKILL)  # the driver and the Ray it started
         driver.wait()
-    # The reference is one machine resuming the same partial folder: a resumed run batches the scans still to do,
-    # so a learned model's outputs equal a fresh run's only up to float32 rounding (measured: last bits).
-    reference = tmp_path / "one_machine_resumed"
-    shutil.copytree(out, reference)
-    assert main(["upsample", str(scans), "-o", str(reference), *UPSAMPLE]) == 0
-    capsys.readouterr()
     assert main(["upsample", str(scans), "-o", str(out), *UPSAMPLE, "--ray"]) == 0
     skipped = int(re.search(r"skipped (\d+) existing", capsys.readouterr().out)[1])
     assert 2 <= skipped < 20, skipped  # what the killed run finished is kept, the rest is done now
-    assert _hashes(out) == _hashes(reference) and set(_hashes(out)) == set(_hashes(one_machine))
+    assert set(_hashes(out)) == set(_hashes(one_machine))  # every scan, no temporary file left
+    # A resumed run batches the scans still to do differently (a last chunk of one), and the actor runs 1 torch
+    # thread where one machine runs 2: a learned model's outputs then equal a fresh run's up to float32 rounding.
+    for name in _hashes(out):
+        got, want = (np.fromfile(root / name, np.float32).reshape(-1, 4) for root in (out, one_machine))
+        assert got.shape == want.shape and np.abs(got - want).max() < 1e-3, name
 
 
 def test_a_bad_address_is_one_line_and_exit_2(scans, tmp_path):
