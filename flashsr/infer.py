@@ -57,6 +57,7 @@ from flashsr.models.pretrained import shipped_models, weights_path
 from flashsr.projection import (check_encoding, check_sensor_fit, clip_range, from_network, point_rows, project,
                                 to_network, unproject)
 from flashsr.sensors import DEFAULT_SENSOR, Sensor, check_factor_offset, get_sensor, sensor_from_dict
+from flashsr.sources.driver_fields import DenseCloud, dense_fields
 from flashsr.surface import edge_pixels
 
 #: Keys that only an official FLASH state dict has (TULIP's has neither).
@@ -581,6 +582,21 @@ def on_rows(model_out: torch.Tensor, offset: int) -> torch.Tensor:
     out = torch.zeros_like(model_out)
     out[..., offset:, :] = model_out[..., :-offset, :]
     return out
+
+
+def upsample_fields(upsampler: "Upsampler", points: np.ndarray, ring: np.ndarray, time_s: np.ndarray | None, *,
+                    sensor: Sensor, drop_beams: int | None = None, rows: np.ndarray | None = None,
+                    **kwargs) -> DenseCloud:
+    """``upsampler.upsample`` of a scan that says each point's laser (``ring`` ``(N,)``) and, where known, its
+    absolute time (``time_s`` ``(N,)`` s), onto ``sensor``: the dense cloud with the ``ring`` and ``time`` fields a
+    ROS driver publishes (:func:`flashsr.sources.driver_fields.dense_fields`). With ``drop_beams`` the measured
+    points are those of the kept rows (:func:`kept_rows`)."""
+    dense = upsampler.upsample(points, sensor=sensor, drop_beams=drop_beams, rows=rows, **kwargs)
+    factor, offset = upsampler.factor, upsampler.offset
+    measured = np.ones(len(points), bool) if drop_beams is None else kept_rows(points, sensor, factor, offset, rows)
+    return dense_fields(dense, int(measured.sum()), np.asarray(ring)[measured],
+                        None if time_s is None else np.asarray(time_s)[measured], sensor, factor, offset,
+                        high_res_input=drop_beams is not None)
 
 
 def kept_rows(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0,

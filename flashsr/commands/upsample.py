@@ -33,12 +33,12 @@ from flashsr.commands._errors import (UsageError, WorkError, add_amp, add_output
                                       apply_output_policy, check_at_least, check_columns, check_device,
                                       check_out_dir, first_line, load_capture, load_sensor, load_upsampler,
                                       model_threads, one_line)
-from flashsr.infer import SensorMismatch, Upsampler, kept_rows, target_sensor
+from flashsr.infer import SensorMismatch, Upsampler, target_sensor, upsample_fields
 from flashsr.io import ScanFileError, output_name, remove_stale_temps, write_scan
 from flashsr.models.mc_dropout import dropout_layers
 from flashsr.sensors import Sensor
 from flashsr.sources import Capture, CaptureError, DecodeStats, is_bag, is_capture
-from flashsr.sources.driver_fields import DenseCloud, dense_fields
+from flashsr.sources.driver_fields import DenseCloud
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -328,19 +328,15 @@ def _run_bag(args: argparse.Namespace, src: Path, dst: Path) -> None:
     def upsample(cloud: "rosbag.BagCloud") -> "np.ndarray | DenseCloud":
         target = _target(upsampler, cloud.sensor, args) if cloud.sensor else sensor or upsampler.sensor
         rows = cloud.rows(target, upsampler.factor, upsampler.offset, args.drop_beams)
+        options = dict(sensor=target, drop_beams=args.drop_beams, rows=rows, mc_samples=args.mc_samples,
+                       max_rel_std=args.max_rel_std)
         try:
-            dense = upsampler.upsample(cloud.points, sensor=target, drop_beams=args.drop_beams, rows=rows,
-                                       mc_samples=args.mc_samples, max_rel_std=args.max_rel_std)
+            if cloud.ring is None:
+                return upsampler.upsample(cloud.points, **options)
+            return upsample_fields(upsampler, cloud.points, cloud.ring, cloud.time_s, **options)
         except ScanFileError as e:  # the cloud does not fit (another sensor's, a high-res one without drop_beams)
             where = f"cloud {cloud.index} of {args.topic or 'its cloud topic'}"
             raise rosbag.BagError(src, f"{where}: {e.problem}") from None
-        if cloud.ring is None:
-            return dense
-        measured = (np.ones(len(cloud.points), bool) if args.drop_beams is None
-                    else kept_rows(cloud.points, target, upsampler.factor, upsampler.offset, rows))
-        return dense_fields(dense, int(measured.sum()), cloud.ring[measured],
-                            None if cloud.time_s is None else cloud.time_s[measured], target, upsampler.factor,
-                            upsampler.offset, high_res_input=args.drop_beams is not None)
 
     remove_stale_temps([dst], tqdm.write)
     try:

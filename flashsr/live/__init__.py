@@ -29,7 +29,7 @@ from flashsr.live.publish import Publisher
 from flashsr.live.udp import Packet, UdpReceiver, replay
 from flashsr.sensors import Sensor
 from flashsr.sources import DecodeStats, Rotation
-from flashsr.sources.driver_fields import DenseCloud, dense_fields
+from flashsr.sources.driver_fields import DenseCloud
 from flashsr.stream import Policy, StreamResult, apply_policy
 
 #: ``decode(packets, stats) -> complete rotations``: a packet decoder of :mod:`flashsr.sources` over received
@@ -86,15 +86,11 @@ class _RotationUpsampler:
         return self.targets[sensor]
 
     def upsample(self, rotation: Rotation) -> tuple[Rotation, DenseCloud]:
-        from flashsr.infer import kept_rows
+        from flashsr.infer import upsample_fields
 
-        up, target = self.upsampler, self._target(rotation.sensor)
-        dense = up.upsample(rotation.points[:, :4], sensor=target, drop_beams=self.drop_beams, rows=rotation.rows)
-        measured = (np.ones(len(rotation.points), bool) if self.drop_beams is None
-                    else kept_rows(rotation.points, target, up.factor, up.offset, rotation.rows))
-        return rotation, dense_fields(dense, int(measured.sum()), rotation.points[measured, 4].astype(np.int64),
-                                      rotation.time_s[measured], target, up.factor, up.offset,
-                                      high_res_input=self.drop_beams is not None)
+        return rotation, upsample_fields(self.upsampler, rotation.points[:, :4], rotation.rows, rotation.time_s,
+                                         sensor=self._target(rotation.sensor), drop_beams=self.drop_beams,
+                                         rows=rotation.rows)
 
 
 class _Rotations:
