@@ -38,7 +38,6 @@ from __future__ import annotations
 import ctypes
 import platform
 import resource
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -48,7 +47,7 @@ import torch
 
 from flashsr.export import example_input, ort_session, to_onnx
 from flashsr.flops import count_flops, matmul_peak_gflops, quantize_linear
-from flashsr.hardware import FAST_PRECISION_FLAGS, cpu_features, parse_device
+from flashsr.hardware import FAST_PRECISION_FLAGS, cpu_features, parse_device, time_call
 from flashsr.models import create_model, list_models
 from flashsr.models.mc_dropout import mc_predict
 
@@ -165,22 +164,6 @@ def peak_memory_mb(call: Callable[[], Any], device: torch.device, torch_mode: bo
         base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         call()
         return (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024
-
-
-def time_call(call: Callable[[], Any], device: torch.device, torch_mode: bool) -> float:
-    """Wall time of one ``call`` in seconds (CUDA events for PyTorch calls on CUDA)."""
-    if device.type == "cuda" and torch_mode:
-        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        start.record()
-        call()
-        end.record()
-        end.synchronize()
-        return start.elapsed_time(end) / 1000.0
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    t0 = time.perf_counter()
-    call()
-    return time.perf_counter() - t0
 
 
 # --- rows ----------------------------------------------------------------------------------------------------

@@ -1,10 +1,11 @@
-"""What this machine has: the devices a ``--device`` may name (:func:`parse_device`), and the CPU's instruction-set
-flags that decide whether reduced precision is native (AMX tiles, AVX-512 bf16, VNNI) or emulated, slower than
-float32."""
+"""What this machine has: the devices a ``--device`` may name (:func:`parse_device`), how long a call takes on one
+(:func:`time_call`), and the CPU's instruction-set flags that decide whether reduced precision is native (AMX
+tiles, AVX-512 bf16, VNNI) or emulated, slower than float32."""
 from __future__ import annotations
 
+import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Callable
 
 if TYPE_CHECKING:
     import torch
@@ -47,3 +48,22 @@ def parse_device(device: str) -> "torch.device":
         if dev.index is not None and dev.index >= torch.cuda.device_count():
             raise ValueError(f"device {device!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
     return dev
+
+
+def time_call(call: Callable[[], Any], device: torch.device, torch_mode: bool) -> float:
+    """Wall time of one ``call`` in seconds (CUDA events for PyTorch calls on CUDA; ``torch_mode`` False: a call
+    outside PyTorch, e.g. onnxruntime's, timed with ``perf_counter`` after a synchronise)."""
+    import torch
+
+    if device.type == "cuda" and torch_mode:
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        call()
+        end.record()
+        end.synchronize()
+        return start.elapsed_time(end) / 1000.0
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    t0 = time.perf_counter()
+    call()
+    return time.perf_counter() - t0

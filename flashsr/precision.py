@@ -17,14 +17,13 @@ and a plausible range distribution).
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 import torch
 
-from flashsr.hardware import native_bf16
+from flashsr.hardware import native_bf16, time_call
 from flashsr.infer import Upsampler
 
 MIN_SPEEDUP = 1.1
@@ -33,10 +32,12 @@ TOLERANCE_M = 0.01
 
 @dataclass(frozen=True)
 class Precision:
-    """The outcome: ``amp`` on or off and why (one line for logs)."""
+    """The outcome: ``amp`` on or off, why (one line for logs), and whether it was ``measured`` (False where the
+    hardware settles it and nothing was timed)."""
 
     amp: bool
     reason: str
+    measured: bool
 
 
 def probe_image(upsampler: Upsampler) -> torch.Tensor:
@@ -50,18 +51,10 @@ def probe_image(upsampler: Upsampler) -> torch.Tensor:
 
 
 def _timed(run: Callable[[], torch.Tensor], device: torch.device, repeats: int) -> tuple[float, torch.Tensor]:
-    """The fastest of ``repeats`` runs after one warm-up, seconds, and the last result."""
+    """The fastest of ``repeats`` runs after one warm-up, seconds (:func:`flashsr.hardware.time_call`), and the
+    warm-up's result."""
     out = run()
-    best = float("inf")
-    for _ in range(repeats):
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        start = time.perf_counter()
-        out = run()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        best = min(best, time.perf_counter() - start)
-    return best, out
+    return min(time_call(run, device, torch_mode=True) for _ in range(repeats)), out
 
 
 def choose_amp(upsampler: Upsampler, *, features: "list[str] | None" = None, repeats: int = 3,
@@ -72,7 +65,8 @@ def choose_amp(upsampler: Upsampler, *, features: "list[str] | None" = None, rep
     kind = "bf16" if upsampler.device.type == "cpu" else "fp16"
     if upsampler.device.type == "cpu" and not native_bf16(features):
         upsampler.amp = False
-        return Precision(False, "float32: bf16 is emulated on this CPU (no AMX or AVX-512 bf16)")
+        return Precision(False, "float32: bf16 is emulated on this CPU (no AMX or AVX-512 bf16)",
+                         measured=False)
     probe = probe_image(upsampler)
 
     def run(amp: bool) -> Callable[[], torch.Tensor]:
@@ -87,4 +81,4 @@ def choose_amp(upsampler: Upsampler, *, features: "list[str] | None" = None, rep
     upsampler.amp = speedup >= min_speedup and diff <= tolerance_m
     verdict = (f"{kind}" if upsampler.amp else "float32") + f": {kind} {speedup:.2f}x float32's speed, mean " \
               f"|difference| {diff:.4f} m (needs >= {min_speedup:g}x and <= {tolerance_m:g} m)"
-    return Precision(upsampler.amp, verdict)
+    return Precision(upsampler.amp, verdict, measured=True)

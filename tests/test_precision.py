@@ -27,7 +27,7 @@ def test_emulated_bf16_is_never_chosen_or_timed(upsampler, monkeypatch):
     monkeypatch.setattr(precision, "_timed", lambda *a: pytest.fail("timed although bf16 is emulated"))
     upsampler.amp = True
     choice = precision.choose_amp(upsampler, features=["avx512f", "avx2"])
-    assert not choice.amp and not upsampler.amp and "emulated" in choice.reason
+    assert not choice.amp and not upsampler.amp and "emulated" in choice.reason and not choice.measured
 
 
 
@@ -65,7 +65,7 @@ def test_cli_amp_modes(monkeypatch, tmp_path, kitti_scan, capsys):
 
     seen = []
     monkeypatch.setattr(precision, "choose_amp", lambda up, **kw: seen.append("auto") or precision.Precision(
-        False, "float32: measured"))
+        False, "float32: measured", measured=True))
     kitti_scan.tofile(tmp_path / "scan.bin")
     base = ["upsample", str(tmp_path / "scan.bin"), "--model", "bilinear_skip", "--drop-beams", "4", "--overwrite"]
     for flags in ([], ["--amp", "off"], ["--amp"]):

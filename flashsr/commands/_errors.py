@@ -115,4 +115,4 @@ def apply_amp(upsampler: "Upsampler", args: argparse.Namespace) -> str | None:
     from flashsr.precision import choose_amp
 
     choice = choose_amp(upsampler)
-    return choice.reason if "emulated" not in choice.reason else None
+    return choice.reason if choice.measured else None
