@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from flashsr.live.udp import lidar_port, read_pcap, replay
+from flashsr.live.udp import lidar_port, loop_pcap, replay
 
 REAL = Path(os.environ.get("FLASHSR_REAL_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"))
 SUMMARY = re.compile(r"frames in (\d+), up-sampled (\d+), dropped (\d+).*?latency median ([\d.]+) ms, "
@@ -35,13 +35,6 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def _looped(pcap: Path, loops: int) -> list[tuple[float, bytes]]:
-    """The capture's lidar packets ``loops`` times back to back, in time as one continuous recording."""
-    packets = list(read_pcap(pcap, lidar_port(pcap)))
-    span = packets[-1][0] - packets[0][0] + (packets[-1][0] - packets[-2][0])
-    return [(t + i * span, data) for i in range(loops) for t, data in packets]
-
-
 def run_once(pcap: Path, sensor: str, threads: int, loops: int, foxglove: bool) -> dict:
     port = _free_udp_port()
     with tempfile.TemporaryDirectory() as tmp:
@@ -50,7 +43,7 @@ def run_once(pcap: Path, sensor: str, threads: int, loops: int, foxglove: bool) 
         child = subprocess.Popen(cmd + (["--foxglove", "0"] if foxglove else []), stdout=subprocess.PIPE,
                                  stderr=subprocess.PIPE, text=True)
         start_line = child.stderr.readline()  # printed once the model is loaded and warmed up
-        packets = _looped(pcap, loops)
+        packets = list(loop_pcap(pcap, lidar_port(pcap), loops))
         started = time.monotonic()
         replay(packets, port, realtime=True)
         seconds = time.monotonic() - started

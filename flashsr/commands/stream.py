@@ -18,12 +18,11 @@ without metadata, unreadable pcap, port in use, output exists, an output that is
 from __future__ import annotations
 
 import argparse
-import itertools
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
-from typing import TYPE_CHECKING, Iterator
+from typing import TYPE_CHECKING
 
 from flashsr.commands._errors import (UsageError, WorkError, add_amp, add_output_policy, add_threads, apply_amp,
                                       apply_output_policy, check_at_least, check_device, check_not_input,
@@ -152,24 +151,6 @@ def _check_mcap(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     with stop_signals() as stop, model_threads(args, STREAM_THREADS) as threads:  # SIGTERM, SIGHUP: as Ctrl-C
         return _run(args, stop, threads)
-
-
-def _looped(pcap: str, port: int, loops: int) -> Iterator[tuple[float, bytes]]:
-    """The capture's ``(time s, payload)`` packets ``loops`` times (0: forever), each pass shifted in time to
-    start one packet interval after the previous one ended, so a real-time replay keeps the sensor's rate."""
-    from flashsr.live.udp import read_pcap
-
-    shift, passes = 0.0, itertools.count() if loops == 0 else range(loops)
-    for _ in passes:
-        first = last = interval = None
-        for stamp, data in read_pcap(pcap, port):
-            if last is not None:
-                interval = stamp - last
-            first, last = stamp if first is None else first, stamp
-            yield stamp + shift, data
-        if first is None:
-            return
-        shift += last - first + (interval or 0.0)
 
 
 @dataclass
@@ -337,13 +318,14 @@ def _stream(args: argparse.Namespace, stream: _Stream, stop: stop_signals) -> Li
     Ouster metadata does not describe (nothing published, no MCAP left)."""
     from flashsr import live
     from flashsr.live.publish import PublishError
+    from flashsr.live.udp import loop_pcap
     from flashsr.sources.ouster import MetadataMismatch
 
     on_frame = (lambda frame: print(frame.line(), file=sys.stderr)) if args.verbose else None
     try:
         return live.run(stream.receiver, stream.decode, stream.upsampler, stream.publisher, policy=args.policy,
                         frame_id=args.frame_id, drop_beams=args.drop_beams, sensor=stream.known,
-                        replay_packets=_looped(args.pcap, stream.pcap_port, args.loop) if args.pcap else None,
+                        replay_packets=loop_pcap(args.pcap, stream.pcap_port, args.loop) if args.pcap else None,
                         realtime=args.rate == "realtime", on_frame=on_frame)
     except MetadataMismatch as e:  # the packets are another sensor's: a mistake, and nothing was published
         stream.publisher.close(keep=False)

@@ -136,6 +136,22 @@ def read_pcap(path: "str | Path", port: int) -> Iterator[tuple[float, bytes]]:
     return ((ts, data) for dport, ts, data in _datagrams(Path(path)) if dport == port)
 
 
+def loop_pcap(path: "str | Path", port: int, loops: int = 1) -> Iterator[tuple[float, bytes]]:
+    """:func:`read_pcap` ``loops`` times (0: forever), each pass shifted in time to start one packet interval after
+    the previous one ended, so a real-time replay of the passes keeps the sensor's rate."""
+    shift, passes = 0.0, itertools.count() if loops == 0 else range(loops)
+    for _ in passes:
+        first = last = interval = None
+        for stamp, data in read_pcap(path, port):
+            if last is not None:
+                interval = stamp - last
+            first, last = stamp if first is None else first, stamp
+            yield stamp + shift, data
+        if first is None:
+            return
+        shift += last - first + (interval or 0.0)
+
+
 def lidar_port(path: "str | Path", probe: int = 1000) -> int:
     """The UDP destination port most of the first ``probe`` datagrams of a capture go to: the lidar data port
     (Velodyne 2368, Ouster 7502 by default; position, IMU packets go elsewhere and are fewer).
