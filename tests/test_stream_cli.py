@@ -170,3 +170,29 @@ def test_live_ouster_packets_of_another_sensor_are_a_mistake(real_data, tmp_path
     assert err == (f"error: --metadata {wrong}: the first 100 packets are of 8448 bytes, none of the 12608 bytes of "
                    "the metadata's lidar packets (LEGACY profile); is it the metadata of this sensor?\n")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_other_foxglove_log_records_reach_the_applications_handlers_once(tmp_path):
+    """The publisher's collector of MCAP write errors takes only those; any other record of foxglove's logger
+    reaches the application's handlers once, as without it, and logging's last resort where there are none (a
+    child process: pytest's own log handlers are always there)."""
+    import io
+    import logging
+
+    from flashsr.live.publish import SINK_LOGGER
+
+    publisher = Publisher(mcap=tmp_path / "x.mcap")
+    seen, handler = io.StringIO(), None
+    try:
+        handler = logging.StreamHandler(seen)
+        logging.getLogger().addHandler(handler)
+        logging.getLogger(SINK_LOGGER).warning("an application handler")
+        assert seen.getvalue() == "an application handler\n" and publisher._errors.reasons == []
+    finally:
+        logging.getLogger().removeHandler(handler)
+        publisher.close(keep=False)
+    code = ("import logging, sys; from flashsr.live.publish import Publisher, SINK_LOGGER; "
+            f"p = Publisher(mcap={str(tmp_path / 'y.mcap')!r}); "
+            "logging.getLogger(SINK_LOGGER).warning('no handler anywhere'); p.close(keep=False)")
+    child = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert child.returncode == 0 and child.stderr == "no handler anywhere\n", child.stderr

@@ -3,8 +3,9 @@ and/or into an MCAP file.
 
 Each cloud is one message: fields ``x, y, z, intensity`` float32 (16-byte stride; the up-sampled cloud adds
 ``confidence`` float32, ``ring`` uint16 and ``time`` float32 s from the rotation's start, 28-byte stride), the
-caller's ``frame_id``, ``timestamp`` the rotation stamp, an identity pose. The MCAP file is written to a temporary file beside the
-output and renamed onto it by :meth:`Publisher.close`, so the output path only ever holds a complete file.
+caller's ``frame_id``, ``timestamp`` the rotation stamp, an identity pose. The MCAP file is written to a temporary
+file beside the output and renamed onto it by :meth:`Publisher.close`, so the output path only ever holds a
+complete file.
 
 A failed MCAP write (a full disk, a file-size limit) is raised by the :meth:`Publisher.publish` that hit it, as
 a :class:`PublishError` naming the file and the cause; the unfinishable temporary file is deleted by
@@ -45,7 +46,7 @@ SINK_LOGGER = "foxglove.log_sink_set"
 
 class _SinkErrors(logging.Handler):
     """Collects foxglove-sdk's reports of failed MCAP writes (their OS error message, e.g. "No space left on
-    device"); other records of that logger are passed on as before."""
+    device"); other records of that logger reach the same handlers as without it."""
 
     def __init__(self) -> None:
         super().__init__(logging.WARNING)
@@ -53,8 +54,9 @@ class _SinkErrors(logging.Handler):
 
     def emit(self, record: logging.LogRecord) -> None:
         text = record.getMessage()
-        if "McapError" not in text:
-            logging.getLogger().handle(record)
+        if "McapError" not in text:  # as without this handler: the record propagates to the application's handlers,
+            if not logging.getLogger(SINK_LOGGER).parent.hasHandlers() and logging.lastResort is not None:
+                logging.lastResort.handle(record)  # and where it has none, logging's last resort prints it
             return
         found = re.search(r'message: "([^"]+)"', text)
         self.reasons.append(found.group(1) if found else text.split("McapError", 1)[1].strip("()"))
