@@ -28,7 +28,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from flashsr.data.layouts import find_scans
+from flashsr.data.layouts import find_scans, walk
 from flashsr.infer import Upsampler, check_scan, low_res_input, merge_points
 from flashsr.errors import WorkError
 from flashsr.io import ScanFileError, is_scan_file, output_name, read_scan, remove_stale_temps, write_scan
@@ -89,17 +89,16 @@ class WriteError(WorkError):
 
 def find_inputs(folder: "str | Path", outdir: "str | Path") -> dict[str, list[Path]]:
     """The inputs under ``folder``, sorted, by kind: ``"scans"`` (scan files), ``"capture"`` (``.pcap``),
-    ``"bag"`` (``.bag`` files and ROS 2 bag folders, not entered: their files are the bag's). Hidden entries and an
-    ``outdir`` inside ``folder`` (outputs of an earlier run) are skipped; other files (a capture's metadata JSON, a
-    README) are not inputs."""
+    ``"bag"`` (``.bag`` files and ROS 2 bag folders, not entered: their files are the bag's). Linked folders are
+    followed, as for scans (:func:`flashsr.data.layouts.walk`); hidden entries and an ``outdir`` inside ``folder``
+    (outputs of an earlier run) are skipped; other files (a capture's metadata JSON, a README) are not inputs."""
     found: dict[str, list[Path]] = {"scans": [], "capture": [], "bag": []}
     out_root = Path(outdir).resolve()
-    for here, dirs, files in os.walk(folder):
-        here = Path(here)
-        dirs[:] = [d for d in sorted(dirs) if not d.startswith(".") and (here / d).resolve() != out_root]
+    for here, dirs, files in walk(folder):
+        dirs[:] = [d for d in dirs if (here / d).resolve() != out_root]
         found["bag"] += [here / d for d in dirs if is_bag(here / d)]
         dirs[:] = [d for d in dirs if not is_bag(here / d)]
-        for path in (here / f for f in sorted(files) if not f.startswith(".")):
+        for path in (here / f for f in files):
             kind = "bag" if path.suffix == ".bag" else "capture" if is_capture(path) else "scans"
             if kind != "scans" or is_scan_file(path):
                 found[kind].append(path)

@@ -167,6 +167,21 @@ def test_output_names_mirror_the_input_names(real_data, tmp_path, capsys):
         "Fahrt ü/scän 1.bin", "Straße 2_r000000.bin", "scän 1.ply"]
 
 
+def test_captures_in_a_linked_folder_are_found_as_scans_are(real_data, tmp_path, capsys):
+    """A folder input assembled from links (as a dataset from several disks) is walked as find_scans walks scan
+    folders: a linked folder of captures is taken, a link back to an ancestor is walked once."""
+    disk = tmp_path / "disk2"
+    disk.mkdir()
+    shutil.copy(real_data / "pcap" / "velodyne_example.pcap", disk / "vlp.pcap")
+    caps = tmp_path / "caps"
+    caps.mkdir()
+    (caps / "day 1").symlink_to(disk, target_is_directory=True)
+    (disk / "loop").symlink_to(caps, target_is_directory=True)
+    out = tmp_path / "out"
+    assert main(["upsample", str(caps), "-o", str(out), "--model", "bilinear_skip"]) == 0, capsys.readouterr()
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()) == ["day 1/vlp_r000000.bin"]
+
+
 def test_captures_and_bags_in_a_folder_are_taken_as_if_given(real_data, tmp_path, capsys):
     """A folder of captures (their metadata JSON beside them) is up-sampled as the captures given one by one, the
     outputs under OUT mirroring the folder; a folder of bags likewise (each bag to OUT/<its path>); a folder that

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Iterator
 
 from flashsr.io import is_scan_file
 
@@ -21,22 +22,13 @@ def real_data_root() -> Path:
     return Path(os.environ.get("FLASHSR_REAL_DATA", Path(__file__).resolve().parents[3] / "shared" / "data" / "real"))
 
 
-def find_scans(root: "str | Path") -> list[Path]:
-    """All scan files under ``root`` (or ``[root]`` for a file), sorted; hidden files and folders skipped.
-
-    Linked folders and files are followed (a dataset assembled from several disks) and named by their path under
-    ``root``, so a linked ``sequences/00`` keeps its group. Each real folder is walked once: a second path to a
-    folder already walked (a link back to an ancestor, i.e. a loop, or two links to one folder) adds nothing,
-    so no frame is found twice. A dangling link with a scan file's name is returned, so that reading it names
-    the missing file instead of dropping the frame without a word.
-    """
-    root = Path(root)
-    if root.is_file():
-        return [root]
-    if not root.is_dir():
-        raise FileNotFoundError(f"{root}: no such file or directory")
+def walk(root: "str | Path") -> Iterator[tuple[Path, list[str], list[str]]]:
+    """``os.walk`` of the folder ``root``, sorted and with hidden entries skipped: ``(folder, subfolder names,
+    file names)``, the subfolder list pruned in place by the caller to skip some. Linked folders and files are
+    followed (a dataset assembled from several disks) and named by their path under ``root``; each real folder is
+    walked once, so a second path to a folder already walked (a link back to an ancestor, i.e. a loop, or two links
+    to one folder) adds nothing."""
     walked: set[tuple[int, int]] = set()
-    found: list[Path] = []
     for folder, dirs, files in os.walk(root, followlinks=True):
         st = os.stat(folder)
         if (st.st_dev, st.st_ino) in walked:
@@ -44,8 +36,24 @@ def find_scans(root: "str | Path") -> list[Path]:
             continue
         walked.add((st.st_dev, st.st_ino))
         dirs[:] = sorted(d for d in dirs if not d.startswith("."))
-        found += [Path(folder, f) for f in files if not f.startswith(".") and is_scan_file(f)
-                  and (os.path.isfile(Path(folder, f)) or not os.path.exists(Path(folder, f)))]
+        yield Path(folder), dirs, sorted(f for f in files if not f.startswith("."))
+
+
+def find_scans(root: "str | Path") -> list[Path]:
+    """All scan files under ``root`` (or ``[root]`` for a file), sorted; hidden files and folders skipped, linked
+    ones followed (:func:`walk`), so a linked ``sequences/00`` keeps its group and no frame is found twice. A
+    dangling link with a scan file's name is returned, so that reading it names the missing file instead of
+    dropping the frame without a word.
+    """
+    root = Path(root)
+    if root.is_file():
+        return [root]
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such file or directory")
+    found: list[Path] = []
+    for folder, _, files in walk(root):
+        found += [folder / f for f in files if is_scan_file(f)
+                  and (os.path.isfile(folder / f) or not os.path.exists(folder / f))]
     return sorted(found)
 
 
