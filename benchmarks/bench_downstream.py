@@ -15,7 +15,7 @@ reference poses (0.2 m voxels) and reports its Chamfer distance (m²) to the hig
 Drives:
 - ``sim:SEED[:FRAMES]``: a simulated drive of the model's sensor (``flashsr simulate``, KITTI-format poses);
 - ``kitti-real``: the 5 consecutive real KITTI frames of ``shared/data/real`` (no poses ship with them: the
-  reference is KISS-ICP on the 64-beam scans);
+  reference is the fine point-to-plane registration of the 64-beam scans, :func:`flashsr.odometry.refine_poses`);
 - ``capture:FILE.pcap:POSES.txt``: the complete rotations of a Velodyne/Ouster capture with a KITTI-format
   poses file (the OS1-128 capture of ``shared/data/real/pcap`` ships one: ``os1-128-real``);
 - a folder in KITTI odometry layout (``velodyne/*.bin`` and ``poses.txt``, or ``sequences/NN/...``).
@@ -50,7 +50,7 @@ from calibrate_confidence import simulated_sensor  # noqa: E402
 from flashsr.data import real_data_root
 from flashsr.infer import KEEP_CONFIDENT, Upsampler, keep_rows
 from flashsr.io import read_scan
-from flashsr.odometry import ate_rmse, kiss_icp_poses, map_chamfer, read_kitti_poses, rpe, world_map
+from flashsr.odometry import ate_rmse, kiss_icp_poses, map_chamfer, read_kitti_poses, refine_poses, rpe, world_map
 
 
 def load_drive(spec: str, sensor: str, workdir: Path) -> tuple[str, list[np.ndarray], np.ndarray | None]:
@@ -85,19 +85,18 @@ def shuffled(cloud: np.ndarray, n_measured: int, rng: np.random.Generator) -> np
     return cloud[order]
 
 
-def score(clouds: list[np.ndarray], measured: list[int], ref: np.ndarray | None, orders: int,
+def score(clouds: list[np.ndarray], measured: list[int], ref: np.ndarray, orders: int,
           hi_map: np.ndarray | None) -> dict:
     """Mean/std of ATE and RPE over ``orders`` point orders, points per frame, map Chamfer (module docstring)."""
     ate, rel = [], []
     for k in range(orders):
         rng = np.random.default_rng(k)
         est = kiss_icp_poses([shuffled(c, m, rng) if k else c for c, m in zip(clouds, measured)])
-        ref_k = est if ref is None else ref
-        ate.append(ate_rmse(est, ref_k))
-        rel.append(rpe(est, ref_k))
+        ate.append(ate_rmse(est, ref))
+        rel.append(rpe(est, ref))
     row = {"points": float(np.mean([len(c) for c in clouds])), "ate": np.mean(ate), "ate_std": np.std(ate),
            "rpe": np.mean(rel), "rpe_std": np.std(rel)}
-    if hi_map is not None and ref is not None:
+    if hi_map is not None:
         row["map_cd"] = map_chamfer(world_map(clouds, ref), hi_map)
     return row
 
@@ -118,9 +117,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for spec in args.drives:
             name, scans, ref = load_drive(spec, simulated, Path(tmp))
-            ref_est = ref if ref is not None else kiss_icp_poses(scans)
-            hi_map = world_map(scans, ref) if args.map and ref is not None else None
-            source = "poses file" if ref is not None else "KISS-ICP on the high-res scans"
+            source = "poses file" if ref is not None else "fine registration of the high-res scans"
+            ref_est = ref if ref is not None else refine_poses(scans, kiss_icp_poses(scans))
+            hi_map = world_map(scans, ref_est) if args.map else None
             print(f"\n## {name}: {len(scans)} frames, reference: {source}")
             extra = ("", "") if hi_map is None else (" map CD m² |", "---|")
             print("| input | points / frame | ATE RMSE m | RPE m / frame |" + extra[0])

@@ -1,10 +1,10 @@
 """Reconstruction scores of what a user gets: each model's raw prediction and its output under each policy.
 
 On the 7 real KITTI scans of ``shared/data/real`` (rows ``0::4`` kept and predicted back on ``kitti-tulip``):
-the raw prediction under the TULIP protocol (the published numbers; empty pixels count as points at the origin)
-and under the ``valid`` protocol, and the output image of each ``--keep`` policy (:meth:`Upsampler.predict`)
-under the ``valid`` protocol, where a point the policy does not emit does not exist (what the output cloud
-holds). MAE, CD (m²), IoU and F1, means over the scans (:mod:`flashsr.metrics`).
+the raw prediction and the output image of each ``--keep`` policy (:meth:`Upsampler.predict`), each under the
+TULIP protocol (the published numbers; empty pixels count as points at the origin, so a pixel the policy
+leaves empty meets the ground truth's own empty pixels there) and under the ``valid`` protocol, where a point
+the policy does not emit does not exist (what the output cloud holds). MAE, CD (m²), IoU and F1, means over the scans (:mod:`flashsr.metrics`).
 
     .venv/bin/python benchmarks/score_output.py tulip_tiny bilinear_skip --keep all confident
 """
@@ -46,8 +46,9 @@ def main() -> None:
                     {**evaluate_frame(raw[0], gt, sensor, protocol, 4), "n": int((raw[0] > 0).sum())})
             for keep in args.keep:
                 out = up.predict(low, keep=keep).range[0]
-                rows.setdefault((f"keep={keep}", "valid"), []).append(
-                    {**evaluate_frame(out, gt, sensor, "valid", 4), "n": int((out > 0).sum())})
+                for protocol in ("tulip", "valid"):
+                    rows.setdefault((f"keep={keep}", protocol), []).append(
+                        {**evaluate_frame(out, gt, sensor, protocol, 4), "n": int((out > 0).sum())})
         for (output, protocol), frames in rows.items():
             mean = {k: float(np.mean([f[k] for f in frames])) for k in (*METRICS, "n")}
             print(f"| `{name}` | {output} | {protocol} | {mean['n']:,.0f} px | " +

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from flashsr.odometry import (PosesError, align_rigid, ate_rmse, kiss_icp_poses, kitti_poses_text, map_chamfer,
-                              read_kitti_poses, rpe, world_map)
+                              read_kitti_poses, refine_poses, register_pair, rpe, world_map)
 
 
 def _poses(n: int, seed: int) -> np.ndarray:
@@ -53,3 +53,27 @@ def test_kiss_icp_follows_a_real_drive_and_the_map_of_a_cloud_is_itself(real_dat
     assert 0.01 < step < 3.0  # this drive moves 0.07 m per frame (10 Hz)
     m = world_map(frames[:1], poses[:1])
     assert map_chamfer(m, m) == 0.0
+
+
+def test_fine_registration_recovers_a_simulated_motion_from_a_poor_start():
+    """register_pair lands within 2 cm and 0.1 deg of the simulator's true motion from a start 0.4 m and 2 deg
+    off (KISS-ICP on these scans is off by about 2.5 cm per frame); refine_poses chains the pairs."""
+    from flashsr.simulate import Simulator
+    from flashsr.simulate.scene import SceneConfig, generate_scene
+
+    sim = Simulator("vlp16-x4", generate_scene(SceneConfig(), 7, 0, 3), seed=7)
+    scans = [sim.scan(f) for f in range(3)]
+    truth = np.stack([np.linalg.inv(scans[0].pose) @ s.pose for s in scans])
+    rel = np.linalg.inv(truth[0]) @ truth[1]
+    start = rel.copy()
+    yaw = np.radians(2.0)
+    start[:3, :3] = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]) @ rel[:3, :3]
+    start[:3, 3] += [0.4, -0.1, 0.05]
+    est = register_pair(scans[1].points, scans[0].points, start)
+    err = np.linalg.inv(rel) @ est
+    assert np.linalg.norm(err[:3, 3]) < 0.02
+    assert np.degrees(np.arccos(np.clip((np.trace(err[:3, :3]) - 1) / 2, -1, 1))) < 0.1
+    rough = truth.copy()
+    rough[:, :3, 3] += [[0, 0, 0], [0.3, 0.0, 0.0], [0.5, 0.1, 0.0]]
+    refined = refine_poses([s.points for s in scans], rough)
+    assert np.allclose(refined[0], np.eye(4)) and rpe(refined, truth) < 0.02 < rpe(rough, truth)
