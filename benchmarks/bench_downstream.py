@@ -67,6 +67,7 @@ def load_drive(spec: str, sensor: str, workdir: Path) -> tuple[str, list[np.ndar
         _, pcap, poses = spec.split(":")
         scans = [rot.points[:, :4] for rot in open_capture(pcap)]
         return Path(pcap).name, scans, read_kitti_poses(poses)[:len(scans)]
+    name = spec
     if spec.startswith("sim:"):
         seed, frames = (spec.split(":")[1:] + ["100"])[:2]
         out = workdir / f"sim{seed}"
@@ -76,7 +77,7 @@ def load_drive(spec: str, sensor: str, workdir: Path) -> tuple[str, list[np.ndar
     root = Path(spec)
     seq = root if (root / "velodyne").is_dir() else next(iter(sorted((root / "sequences").iterdir())))
     files = sorted((seq / "velodyne").glob("*.bin"))
-    return spec, [read_scan(f) for f in files], read_kitti_poses(seq / "poses.txt")[:len(files)]
+    return name, [read_scan(f) for f in files], read_kitti_poses(seq / "poses.txt")[:len(files)]
 
 
 def shuffled(cloud: np.ndarray, n_measured: int, rng: np.random.Generator) -> np.ndarray:
@@ -125,23 +126,38 @@ def main() -> None:
             print("| input | points / frame | ATE RMSE m | RPE m / frame |" + extra[0])
             print("|---|---|---|---|" + extra[1])
 
-            def report(label: str, clouds: list[np.ndarray], measured: list[int]) -> None:
+            def report(label: str, clouds: list[np.ndarray], measured: list[int]) -> dict:
                 t = time.perf_counter()
                 r = score(clouds, measured, ref_est, args.orders, hi_map)
                 cd = f" {r['map_cd']:.4f} |" if "map_cd" in r else ""
                 print(f"| {label} | {r['points']:,.0f} | {r['ate']:.4f} ± {r['ate_std']:.4f} | "
                       f"{r['rpe']:.4f} ± {r['rpe_std']:.4f} |{cd}", flush=True)
                 tqdm.write(f"  ({label}: {time.perf_counter() - t:.0f} s)", file=sys.stderr)
+                return r
 
             sensor = next(iter(ups.values())).sensor
-            report("high-res scan", scans, [len(s) for s in scans])
+            high = report("high-res scan", scans, [len(s) for s in scans])
             low = [keep_rows(s, sensor, 4) for s in scans]
-            report("low-res input (rows 0::4)", low, [len(s) for s in low])
+            base = report("low-res input (rows 0::4)", low, [len(s) for s in low])
+            verdicts = []
             for model, up in ups.items():
                 for keep in args.keep:
                     dense = [up.upsample(s, drop_beams=4, keep=keep) for s in scans]
                     label = f"`{model}` keep={keep}" + (f" ({KEEP_CONFIDENT})" if keep == "confident" else "")
-                    report(label, dense, [len(s) for s in low])
+                    verdicts.append(f"{label} {_verdict(report(label, dense, [len(s) for s in low]), base)}")
+            if not (high["ate"] < base["ate"] and high["rpe"] < base["rpe"]):
+                print("\nThe high-res scan itself does not beat the input on ATE and RPE here: this drive cannot "
+                      "judge an up-sampling.")
+            print("\nAgainst the input (ATE and RPE no worse, at least 2x its points):\n" +
+                  "\n".join(f"- {v}" for v in verdicts))
+
+
+def _verdict(row: dict, base: dict) -> str:
+    """Whether a variant's row passes the issue's check against the low-res input's row."""
+    checks = {"ATE": row["ate"] <= base["ate"], "RPE": row["rpe"] <= base["rpe"],
+              "2x points": row["points"] >= 2 * base["points"]}
+    failed = [name for name, ok in checks.items() if not ok]
+    return "passes" if not failed else "fails " + ", ".join(failed)
 
 
 def _cpu_name() -> str:
