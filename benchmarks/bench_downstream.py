@@ -18,7 +18,9 @@ Drives:
   reference is the fine point-to-plane registration of the 64-beam scans, :func:`flashsr.odometry.refine_poses`);
 - ``capture:FILE.pcap:POSES.txt``: the complete rotations of a Velodyne/Ouster capture with a KITTI-format
   poses file (the OS1-128 capture of ``shared/data/real/pcap`` ships one: ``os1-128-real``);
-- a folder in KITTI odometry layout (``velodyne/*.bin`` and ``poses.txt``, or ``sequences/NN/...``).
+- a folder in KITTI odometry layout (:func:`flashsr.odometry.kitti_drive`): a sequence folder (``velodyne/*.bin``
+  and ``poses.txt``) or the KITTI odometry ``dataset`` folder (``sequences/NN`` with ``calib.txt``, and
+  ``poses/NN.txt``, the camera's poses, moved into the LiDAR frame); ``--frames START:STOP`` picks a window.
 
 The first model's sensor is the high-res sensor of the run (baselines are put on it; simulated drives are of
 the sensor its training scans were simulated with, the HDL-64E for the ``kitti-*`` projections); per-sensor
@@ -50,11 +52,14 @@ from calibrate_confidence import simulated_sensor  # noqa: E402
 from flashsr.data import real_data_root
 from flashsr.infer import KEEP_CONFIDENT, Upsampler, keep_rows
 from flashsr.io import read_scan
-from flashsr.odometry import ate_rmse, kiss_icp_poses, map_chamfer, read_kitti_poses, refine_poses, rpe, world_map
+from flashsr.odometry import (ate_rmse, kiss_icp_poses, kitti_drive, map_chamfer, read_kitti_poses, refine_poses, rpe,
+                              world_map)
 
 
-def load_drive(spec: str, sensor: str, workdir: Path) -> tuple[str, list[np.ndarray], np.ndarray | None]:
-    """``(name, scans (F, (N_i, C)), reference poses (F, 4, 4) or None)`` of a drive spec (module docstring)."""
+def load_drive(spec: str, sensor: str, workdir: Path,
+               frames: tuple[int | None, int | None] = (None, None)) -> tuple[str, list[np.ndarray], np.ndarray | None]:
+    """``(name, scans (F, (N_i, C)), reference poses (F, 4, 4) or None)`` of a drive spec (module docstring);
+    ``frames``: the ``[start, stop)`` slice of a folder's scans."""
     if spec == "kitti-real":
         files = sorted((real_data_root() / "kitti-hdl64").glob("kitti_raw_seqA_*.bin"))
         return spec, [read_scan(f) for f in files], None
@@ -74,10 +79,9 @@ def load_drive(spec: str, sensor: str, workdir: Path) -> tuple[str, list[np.ndar
         subprocess.run([sys.executable, "-m", "flashsr.cli", "simulate", "--sensor", sensor, "--frames", frames,
                         "--seed", seed, "--out", str(out), "--no-labels"], check=True, stdout=subprocess.DEVNULL)
         spec = str(out)
-    root = Path(spec)
-    seq = root if (root / "velodyne").is_dir() else next(iter(sorted((root / "sequences").iterdir())))
-    files = sorted((seq / "velodyne").glob("*.bin"))
-    return name, [read_scan(f) for f in files], read_kitti_poses(seq / "poses.txt")[:len(files)]
+    files, poses = kitti_drive(spec)
+    lo, hi = frames
+    return name, [read_scan(f) for f in files[lo:hi]], poses[lo:hi]
 
 
 def shuffled(cloud: np.ndarray, n_measured: int, rng: np.random.Generator) -> np.ndarray:
@@ -109,6 +113,8 @@ def main() -> None:
     p.add_argument("--keep", nargs="+", default=["all", "confident"], help="output policies to compare")
     p.add_argument("--orders", type=int, default=5, help="point orders per variant (mean and std reported)")
     p.add_argument("--map", action="store_true", help="also the map Chamfer distance (drives with poses)")
+    p.add_argument("--frames", default=":", metavar="START:STOP",
+                   help="the window of a folder drive's scans (Python slice bounds; default: all)")
     args = p.parse_args()
     print(f"# {' '.join(shlex.quote(a) for a in sys.argv)}\n# CPU: {platform.processor() or platform.machine()}, "
           f"{_cpu_name()}; KEEP_CONFIDENT = {KEEP_CONFIDENT}")
@@ -117,7 +123,7 @@ def main() -> None:
     simulated = simulated_sensor(first.sensor)
     with tempfile.TemporaryDirectory() as tmp:
         for spec in args.drives:
-            name, scans, ref = load_drive(spec, simulated, Path(tmp))
+            name, scans, ref = load_drive(spec, simulated, Path(tmp), _window(args.frames))
             source = "poses file" if ref is not None else "fine registration of the high-res scans"
             ref_est = ref if ref is not None else refine_poses(scans, kiss_icp_poses(scans))
             hi_map = world_map(scans, ref_est) if args.map else None
@@ -150,6 +156,15 @@ def main() -> None:
                       "judge an up-sampling.")
             print("\nAgainst the input (ATE and RPE no worse, at least 2x its points):\n" +
                   "\n".join(f"- {v}" for v in verdicts))
+
+
+def _window(text: str) -> tuple[int | None, int | None]:
+    """``"START:STOP"`` (either may be empty) -> slice bounds."""
+    try:
+        start, stop = text.split(":")
+        return (int(start) if start else None, int(stop) if stop else None)
+    except ValueError:
+        raise SystemExit(f"--frames: expected START:STOP, got {text!r}") from None
 
 
 def _verdict(row: dict, base: dict) -> str:

@@ -47,6 +47,54 @@ def read_kitti_poses(path: "str | Path") -> np.ndarray:
     return poses
 
 
+def read_kitti_calib(path: "str | Path") -> np.ndarray:
+    """The ``Tr`` line of a KITTI odometry ``calib.txt`` (velodyne -> left camera) -> ``(4, 4)`` float64."""
+    path = Path(path)
+    try:
+        lines = dict(line.split(":", 1) for line in path.read_text().splitlines() if ":" in line)
+        values = np.array(lines["Tr"].split(), dtype=np.float64)
+    except (OSError, ValueError, KeyError) as e:
+        raise PosesError(f"{path}: not a KITTI calib.txt with a 'Tr:' line ({first_line(e)})") from None
+    if values.shape != (12,) or not np.isfinite(values).all():
+        raise PosesError(f"{path}: the 'Tr:' line needs 12 finite numbers, got {values.size}")
+    tr = np.eye(4)
+    tr[:3] = values.reshape(3, 4)
+    return tr
+
+
+def kitti_drive(path: "str | Path") -> tuple[list[Path], np.ndarray]:
+    """The scans and the LiDAR's reference poses of a drive in KITTI odometry layout: ``(files, (F, 4, 4))``.
+
+    ``path`` is a sequence folder (``velodyne/*.bin``) or a folder above one (``sequences/NN``: the first
+    sequence). Poses come from the sequence's own ``poses.txt`` (LiDAR frame, as ``flashsr simulate`` writes it)
+    or, as KITTI ships them, from ``poses/NN.txt`` beside ``sequences/``: those are the left camera's poses, so
+    they are moved into the LiDAR frame with the sequence's ``calib.txt`` (``Tr^-1 @ T_cam @ Tr``).
+    """
+    root = Path(path)
+    if (root / "velodyne").is_dir():
+        seq = root
+    elif (root / "sequences").is_dir() and (found := sorted(p for p in (root / "sequences").iterdir() if p.is_dir())):
+        seq = found[0]
+    else:
+        raise PosesError(f"{root}: no velodyne/ folder and no sequences/NN/velodyne/ below it")
+    files = sorted((seq / "velodyne").glob("*.bin"))
+    if not files:
+        raise PosesError(f"{seq / 'velodyne'}: no .bin scans")
+    if (seq / "poses.txt").is_file():
+        poses = read_kitti_poses(seq / "poses.txt")
+    elif (cam := seq.parent.parent / "poses" / f"{seq.name}.txt").is_file():
+        if not (seq / "calib.txt").is_file():
+            raise PosesError(f"{seq}: {cam} holds camera poses, but there is no calib.txt to move them into the "
+                             "LiDAR frame")
+        tr = read_kitti_calib(seq / "calib.txt")
+        poses = np.linalg.inv(tr) @ read_kitti_poses(cam) @ tr
+    else:
+        raise PosesError(f"{seq}: no poses.txt and no {cam}")
+    if len(poses) < len(files):
+        raise PosesError(f"{seq}: {len(files)} scans but only {len(poses)} poses")
+    return files, poses[:len(files)]
+
+
 def kitti_poses_text(poses: np.ndarray) -> str:
     """``(N, 4, 4)`` poses -> the text of a KITTI pose file (relative to nothing: written as given)."""
     return "".join(" ".join(f"{v:.9e}" for v in p[:3].ravel()) + "\n" for p in np.asarray(poses))

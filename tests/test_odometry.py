@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from flashsr.odometry import (PosesError, align_rigid, ate_rmse, kiss_icp_poses, kitti_poses_text, map_chamfer,
+from flashsr.odometry import (PosesError, align_rigid, ate_rmse, kiss_icp_poses, kitti_drive, kitti_poses_text,
+                              map_chamfer,
                               read_kitti_poses, refine_poses, register_pair, rpe, world_map)
 
 
@@ -77,3 +78,28 @@ def test_fine_registration_recovers_a_simulated_motion_from_a_poor_start():
     rough[:, :3, 3] += [[0, 0, 0], [0.3, 0.0, 0.0], [0.5, 0.1, 0.0]]
     refined = refine_poses([s.points for s in scans], rough)
     assert np.allclose(refined[0], np.eye(4)) and rpe(refined, truth) < 0.02 < rpe(rough, truth)
+
+
+def test_kitti_odometry_layout_gives_lidar_poses_from_the_camera_poses_and_calib(tmp_path):
+    """KITTI ships the left camera's poses in poses/NN.txt; kitti_drive moves them into the LiDAR frame with
+    calib.txt's Tr (a sequence's own poses.txt, as flashsr simulate writes it, is already in the LiDAR frame)."""
+    lidar = _poses(4, 3)
+    tr = np.eye(4)
+    tr[:3, :3] = [[0.0, -1, 0], [0, 0, -1], [1, 0, 0]]  # KITTI's axes: x right, y down, z forward
+    tr[:3, 3] = [-0.004, -0.076, -0.272]
+    seq = tmp_path / "dataset" / "sequences" / "00"
+    (seq / "velodyne").mkdir(parents=True)
+    for i in range(4):
+        np.zeros((5, 4), np.float32).tofile(seq / "velodyne" / f"{i:06d}.bin")
+    (tmp_path / "dataset" / "poses").mkdir()
+    (tmp_path / "dataset" / "poses" / "00.txt").write_text(kitti_poses_text(tr @ lidar @ np.linalg.inv(tr)))
+    with pytest.raises(PosesError, match="calib.txt"):
+        kitti_drive(tmp_path / "dataset")
+    (seq / "calib.txt").write_text("P0: " + " ".join(["0"] * 12) + "\nTr: " +
+                                   " ".join(f"{v:.9e}" for v in tr[:3].ravel()) + "\n")
+    files, poses = kitti_drive(tmp_path / "dataset")
+    assert [f.name for f in files] == [f"{i:06d}.bin" for i in range(4)]
+    assert np.allclose(poses, lidar, atol=1e-8)
+    (seq / "poses.txt").write_text(kitti_poses_text(lidar[:2]))
+    with pytest.raises(PosesError, match="4 scans but only 2 poses"):
+        kitti_drive(seq)
