@@ -57,9 +57,9 @@ from flashsr.odometry import (ate_rmse, kiss_icp_poses, kitti_drive, map_chamfer
 
 
 def load_drive(spec: str, sensor: str, workdir: Path,
-               frames: tuple[int | None, int | None] = (None, None)) -> tuple[str, list[np.ndarray], np.ndarray | None]:
+               window: tuple[int | None, int | None] = (None, None)) -> tuple[str, list[np.ndarray], np.ndarray | None]:
     """``(name, scans (F, (N_i, C)), reference poses (F, 4, 4) or None)`` of a drive spec (module docstring);
-    ``frames``: the ``[start, stop)`` slice of a folder's scans."""
+    ``window``: the ``[start, stop)`` slice of a folder's scans."""
     if spec == "kitti-real":
         files = sorted((real_data_root() / "kitti-hdl64").glob("kitti_raw_seqA_*.bin"))
         return spec, [read_scan(f) for f in files], None
@@ -80,8 +80,8 @@ def load_drive(spec: str, sensor: str, workdir: Path,
                         "--seed", seed, "--out", str(out), "--no-labels"], check=True, stdout=subprocess.DEVNULL)
         spec = str(out)
     files, poses = kitti_drive(spec)
-    lo, hi = frames
-    return name, [read_scan(f) for f in files[lo:hi]], poses[lo:hi]
+    start, stop = window
+    return name, [read_scan(f) for f in files[start:stop]], poses[start:stop]
 
 
 def shuffled(cloud: np.ndarray, n_measured: int, rng: np.random.Generator) -> np.ndarray:

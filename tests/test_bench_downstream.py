@@ -1,0 +1,34 @@
+"""benchmarks/bench_downstream.py end to end on a tiny simulated drive (and the KITTI-folder window)."""
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_downstream_benchmark_scores_a_simulated_drive_and_says_what_passes(tmp_path):
+    pytest.importorskip("kiss_icp", reason="kiss-icp (the downstream extra) is not installed")
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_downstream.py"), "--drives", "sim:1:3",
+                          "--models", "bilinear_skip", "--keep", "all", "--orders", "1"],
+                         capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert "## sim:1:3: 3 frames, reference: poses file" in out.stdout
+    rows = [line for line in out.stdout.splitlines() if line.startswith("| ")]
+    assert [r.split("|")[1].strip() for r in rows[1:]] == ["high-res scan", "low-res input (rows 0::4)",
+                                                          "`bilinear_skip` keep=all"]
+    verdict = out.stdout.splitlines()[-1]
+    assert verdict.startswith("- `bilinear_skip` keep=all ") and ("passes" in verdict or "fails" in verdict)
+
+
+def test_a_folder_drive_takes_the_frames_window(tmp_path):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        from bench_downstream import load_drive
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    name, scans, poses = load_drive("sim:2:4", "vlp16-x4", tmp_path)
+    assert name == "sim:2:4" and len(scans) == 4 and poses.shape == (4, 4, 4)
+    _, window, part = load_drive(str(tmp_path / "sim2"), "vlp16-x4", tmp_path, (1, 3))
+    assert len(window) == 2 and (window[0] == scans[1]).all() and (part == poses[1:3]).all()
