@@ -14,6 +14,9 @@ Each kind has two values: for predictions that agree with the strongest interpol
 :data:`AGREE_TOL`) and for those that depart from it. Two estimators that agree are more often right, and points
 that depart from the interpolation are what hurt a robot's odometry most (``benchmarks/README.md``, "Downstream").
 
+The output policy also asks where a point lies: :func:`ground_level` reads a scan's ground level from its
+measured points and :func:`near_ground` marks the predicted points close above it (:mod:`flashsr.infer`).
+
 Measured points have confidence 1. Each value is the fraction of predicted points of that kind that land within
 :attr:`ConfidenceTable.tolerance_m` of the true range *and* where the sensor has a return, measured on simulated
 scans (never on real ones) by :func:`calibrate`; ``benchmarks/calibrate_confidence.py`` makes the shipped tables
@@ -28,6 +31,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
+from flashsr.sensors import Sensor
 from flashsr.surface import bracket_jump
 
 #: Lower edges of the jump bins (relative jump; the last bin is open above).
@@ -36,6 +40,14 @@ JUMP_EDGES = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0)
 #: have a confidence of their own (the jump bins, open, beyond).
 MEASURED, OPEN, BEYOND = -1, len(JUMP_EDGES), len(JUMP_EDGES) + 1
 KINDS = BEYOND + 1
+
+#: The kind of the smoothest bracket (the first jump bin: the two measured rows differ by under 5 %).
+SMOOTH = 0
+#: Ground level of a scan (:func:`ground_level`): this percentile of the heights of its measured points that lie
+#: 3-30 m away horizontally.
+GROUND_PERCENTILE = 15.0
+#: A predicted point lower than this above its scan's ground level counts as ground (:func:`near_ground`).
+GROUND_MARGIN_M = 0.3
 
 #: A prediction *departs* from the strongest interpolation where they differ by more than this share of the
 #: interpolated range (or where only one of them has a return).
@@ -92,6 +104,40 @@ def departs_from(pred_m: np.ndarray, interp_m: np.ndarray, tol: float = AGREE_TO
 #: bilinear_skip``): used for every model without a table of its own.
 DEFAULT_TABLE = ConfidenceTable(agree=(0.832, 0.728, 0.776, 0.707, 0.362, 0.061, 0.012, 0.578, 0.797),
                                 depart=(0.832, 0.728, 0.776, 0.707, 0.362, 0.061, 0.012, 0.578, 0.797))
+
+
+def ground_level(xyz: np.ndarray) -> float | None:
+    """Height (m, sensor frame, z up) of the ground under a scan from its measured points ``(N, >=3)`` metres:
+    the :data:`GROUND_PERCENTILE` percentile of the heights of the points 3-30 m away horizontally (the ground
+    is the largest low surface around a vehicle or robot, whatever the sensor's mounting height); None with fewer
+    than 100 such points."""
+    xyz = np.asarray(xyz)
+    return _ground_level(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1]))
+
+
+def _ground_level(z: np.ndarray, horizontal: np.ndarray) -> float | None:
+    z = z[(horizontal > 3.0) & (horizontal < 30.0)]
+    return float(np.percentile(z, GROUND_PERCENTILE)) if len(z) >= 100 else None
+
+
+def near_ground(range_m: np.ndarray, sensor: Sensor, factor: int, offset: int = 0,
+                margin_m: float = GROUND_MARGIN_M) -> np.ndarray:
+    """``(B, H, W)`` bool: the pixels of ``(B, H, W)`` range images in metres on ``sensor``'s rows (measured rows
+    ``offset::factor`` filled in; any width: a crop works too) whose point lies less than ``margin_m`` above the
+    frame's ground level (:func:`ground_level` of the measured rows' points; ``-sensor.mount_height_m`` where
+    they are too few). Heights come from the rows' elevations and emitter heights, so no azimuth is needed."""
+    image = np.asarray(range_m, np.float64)
+    if image.ndim != 3 or image.shape[1] != sensor.beams:
+        raise ValueError(f"expected (B, {sensor.beams}, W) range images for {sensor.name!r}, got {image.shape}")
+    elev = np.radians(sensor.row_elevations_deg())[:, None]
+    z = image * np.sin(elev) + sensor.row_heights_m()[:, None]
+    horizontal = image * np.cos(elev)
+    out = np.zeros(image.shape, bool)
+    for b in range(len(image)):
+        valid = image[b, offset::factor] > 0
+        level = _ground_level(z[b, offset::factor][valid], horizontal[b, offset::factor][valid])
+        out[b] = z[b] < (-sensor.mount_height_m if level is None else level) + margin_m
+    return out
 
 
 def bracket_kind(low_m: np.ndarray, factor: int, offset: int = 0) -> np.ndarray:

@@ -16,9 +16,12 @@ Decisions:
   within 0.5 m of a real return), the last column of every output cloud (1 for measured points).
 - **Output policy** ``keep``: ``"confident"`` (default) emits the predicted points with confidence >=
   :data:`KEEP_CONFIDENT` on which the model and the strongest interpolation agree
-  (:func:`flashsr.confidence.departs_from`), the policy chosen by the downstream odometry benchmark
-  (``benchmarks/bench_downstream.py``, ``benchmarks/README.md`` "Downstream": points that depart from the
-  interpolation made KISS-ICP worse even where they were more often right); a number emits the points with
+  (:func:`flashsr.confidence.departs_from`) and, where the model has a ground margin (``ground_margin_m``; the
+  shipped KITTI models have none), only those on the smoothest brackets (:data:`flashsr.confidence.SMOOTH`) or
+  near the ground (:func:`flashsr.confidence.near_ground`): the policy chosen by the downstream odometry
+  benchmark (``benchmarks/bench_downstream.py``, ``benchmarks/README.md`` "Downstream": points that depart from
+  the interpolation made KISS-ICP worse even where they were more often right, and confident points off the
+  ground and the smoothest surfaces made simulated drives drift); a number emits the points with
   confidence >= it, departing or not; ``"all"`` emits every prediction. Except with ``"all"``, predicted rows
   outside the input's measured rows (past the sensor's measured vertical field of view) are never emitted.
   Evaluation scores the raw prediction.
@@ -47,7 +50,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from flashsr.confidence import BEYOND, DEFAULT_TABLE, ConfidenceTable, bracket_kind, departs_from
+from flashsr.confidence import (BEYOND, DEFAULT_TABLE, GROUND_MARGIN_M, SMOOTH, ConfidenceTable, bracket_kind,
+                                departs_from, near_ground)
 from flashsr.errors import UsageError, first_line
 from flashsr.io import ScanFileError
 from flashsr.models import create_model, is_learned, list_models, load_model, read_meta
@@ -243,6 +247,10 @@ class Upsampler:
             effect is in ``benchmarks/README.md``). None: off.
         keep: the output policy (module docstring): ``"confident"``, ``"all"`` or a confidence threshold.
         confidence: the model's confidence table (shipped models: their own, from the catalogue).
+        ground_margin_m: the ``"confident"`` policy's ground band (module docstring,
+            :func:`flashsr.confidence.near_ground`): off the smoothest brackets only points less than this above
+            the scan's ground level are emitted; None: no such bound. Shipped models: the catalogue's
+            ``ground_margin_m`` where it gives one (None for the KITTI models).
     """
 
     def __init__(self, model: nn.Module, *, sensor: "Sensor | str | dict" = DEFAULT_SENSOR,
@@ -250,7 +258,8 @@ class Upsampler:
                  amp: bool = False, valid_range: tuple[float, float] | None = None,
                  input_window: tuple[float, float] | None = None, encoding: str = "log",
                  edge_filter: float | None = None, keep: "str | float" = "confident",
-                 confidence: ConfidenceTable = DEFAULT_TABLE) -> None:
+                 confidence: ConfidenceTable = DEFAULT_TABLE,
+                 ground_margin_m: float | None = GROUND_MARGIN_M) -> None:
         self.device = torch.device(device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device {device!r} requested but CUDA is not available")
@@ -259,7 +268,7 @@ class Upsampler:
         self.factor = factor or model_upscale(model)
         self.offset, self.amp = offset, amp
         self.valid_range, self.input_window = valid_range, input_window
-        self.keep, self.confidence = keep, confidence
+        self.keep, self.confidence, self.ground_margin_m = keep, confidence, ground_margin_m
         self.encoding = check_encoding(encoding)
         self.edge_filter = edge_filter
         self._compiled: nn.Module | None = None
@@ -275,6 +284,17 @@ class Upsampler:
     def keep(self, value: "str | float") -> None:
         keep_threshold(value)
         self._keep = value
+
+    @property
+    def ground_margin_m(self) -> float | None:
+        """The ``"confident"`` policy's ground band in metres, or None (see the class docstring)."""
+        return self._ground_margin_m
+
+    @ground_margin_m.setter
+    def ground_margin_m(self, value: float | None) -> None:
+        if value is not None and not (np.isfinite(value) and value >= 0):
+            raise ValueError(f"ground_margin_m must be a finite number >= 0 or None, got {value!r}")
+        self._ground_margin_m = None if value is None else float(value)
 
     @property
     def valid_range(self) -> tuple[float, float] | None:
@@ -395,6 +415,7 @@ class Upsampler:
             up = cls.from_checkpoint(weights_path(name), device=device, amp=amp, sensor=sensor)
             if (table := shipped_models()[name].get("confidence")) is not None:
                 up.confidence = ConfidenceTable.from_dict(table)
+            up.ground_margin_m = shipped_models()[name].get("ground_margin_m", GROUND_MARGIN_M)
             return up
         if name in BASELINES:
             return cls.from_name(name, device=device, amp=amp, sensor=sensor or DEFAULT_SENSOR)
@@ -480,13 +501,23 @@ class Upsampler:
         threshold = keep_threshold(keep)
         if threshold is not None:
             drop = (confidence < threshold) | (kind == BEYOND)
-            pred[drop | departs if keep == "confident" else drop] = 0.0
+            if keep == "confident":
+                drop |= departs
+                if self.ground_margin_m is not None:
+                    drop |= (kind != SMOOTH) & ~self._near_ground(pred, low_m, sensor or self.sensor)
+            pred[drop] = 0.0
         pred[:, self.offset::self.factor] = low_m
         confidence[pred <= 0] = 0.0
         if std is not None:
             std = std.cpu().numpy()
             std[:, self.offset::self.factor] = 0.0
         return Prediction(pred, confidence, std)
+
+    def _near_ground(self, pred: np.ndarray, low_m: np.ndarray, sensor: Sensor) -> np.ndarray:
+        """:func:`flashsr.confidence.near_ground` of a prediction with its measured rows filled in."""
+        full = pred.copy()
+        full[:, self.offset::self.factor] = low_m
+        return near_ground(full, sensor, self.factor, self.offset, self.ground_margin_m)
 
     def interpolation(self, low_m: np.ndarray) -> np.ndarray:
         """The strongest interpolation (``bilinear_skip``) of ``(B, h, W)`` metres -> ``(B, H, W)`` metres, which

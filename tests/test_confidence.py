@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from flashsr.cli import main
-from flashsr.confidence import (BEYOND, DEFAULT_TABLE, JUMP_EDGES, KINDS, MEASURED, OPEN, ConfidenceTable,
-                                bracket_kind, calibrate, departs_from)
+from flashsr.confidence import (BEYOND, DEFAULT_TABLE, JUMP_EDGES, KINDS, MEASURED, OPEN, SMOOTH, ConfidenceTable,
+                                bracket_kind, calibrate, departs_from, ground_level, near_ground)
 from flashsr.infer import Upsampler, keep_rows
 from flashsr.io import ScanFileError, read_scan
 from flashsr.models import create_model
@@ -154,7 +154,8 @@ def test_api_refuses_what_the_cli_refuses(real_data, kitti_scan, tmp_path, capsy
 def test_keep_and_range_options_are_checked(kitti_scan, tmp_path, capsys):
     src = tmp_path / "scan.bin"
     keep_rows(kitti_scan, SENSOR, 4).tofile(src)
-    for bad in (["--keep", "some"], ["--keep", "1.5"], ["--range", "9", "3"]):
+    for bad in (["--keep", "some"], ["--keep", "1.5"], ["--range", "9", "3"], ["--ground-margin", "-1"],
+                ["--ground-margin", "low"]):
         assert main(["upsample", str(src), "-o", str(tmp_path / "o"), "--model", "bilinear_skip", *bad]) == 2
         assert capsys.readouterr().err.startswith("error: --")
     assert main(["upsample", str(src), "-o", str(tmp_path / "o"), "--model", "bilinear_skip", "--format", "ply",
@@ -178,3 +179,60 @@ def test_every_scan_format_carries_the_confidence(kitti_scan, tmp_path, fmt):
     else:
         got = read_scan(out)[:, -1]
     assert np.array_equal(got, expected[:, -1]) and (got[:len(low)] == 1).all() and (got[len(low):] < 1).any()
+
+
+def test_ground_level_is_found_whatever_the_mounting_height():
+    """A robot's sensor 0.5 m up and a car's 1.73 m up: the ground level comes from the points (the lowest large
+    surface 3-30 m around), not from a mounting height; too few points say so (None)."""
+    rng = np.random.default_rng(0)
+    for height in (0.5, 1.73):
+        ground = np.column_stack([rng.uniform(-30, 30, (4000, 2)), rng.normal(-height, 0.02, 4000)])
+        wall = np.column_stack([np.full(3000, 8.0), rng.uniform(-10, 10, 3000), rng.uniform(-height, 4, 3000)])
+        assert ground_level(np.concatenate([ground, wall])) == pytest.approx(-height, abs=0.05)
+    assert ground_level(np.zeros((50, 3))) is None
+
+
+def test_near_ground_marks_the_pixels_low_above_the_measured_ground():
+    sensor = get_sensor("kitti-tulip")
+    elev = np.radians(sensor.row_elevations_deg())
+    image = np.where(elev[:, None] < -0.02, 1.73 / np.sin(-np.minimum(elev, -1e-3))[:, None], 20.0)
+    image = np.broadcast_to(np.clip(image, 0, 80), (sensor.beams, sensor.width)).astype(np.float32)
+    near = near_ground(image[None], sensor, 4, margin_m=0.3)[0]
+    z = unproject(image, sensor, keep_empty=True)[:, 2].reshape(image.shape)
+    assert near.any() and (~near).any()
+    assert np.array_equal(near, z < ground_level(unproject(image[0::4], sensor.low_res(4))) + 0.3)
+
+
+def test_the_confident_policy_emits_smooth_or_ground_points_and_without_a_margin_every_confident_one(kitti_scan):
+    """``confident``: confidence >= the threshold, agreeing with the interpolation, inside the field of view,
+    and on the smoothest brackets or near the ground (``ground_margin_m``); with ``ground_margin_m=None`` (the
+    KITTI models') every such point, whatever its height."""
+    up = Upsampler.load("bilinear_skip")
+    assert up.ground_margin_m == 0.3
+    low = project(keep_rows(kitti_scan, SENSOR, 4), SENSOR.low_res(4)).range
+    pred = up.predict(low, keep="all")
+    kind = bracket_kind(low, 4)
+    confident = (pred.confidence[0] >= 0.7) & (kind != BEYOND) & (kind != MEASURED) & (pred.range[0] > 0)
+    out = up.predict(low).range[0]
+    emitted = (out > 0) & (kind != MEASURED)
+    near = near_ground(np.where(kind == MEASURED, low.repeat(4, 0), pred.range[0])[None], SENSOR, 4, margin_m=0.3)[0]
+    assert np.array_equal(emitted, confident & ((kind == SMOOTH) | near))
+    assert (emitted & (kind != SMOOTH)).any() and (emitted & (kind == SMOOTH) & ~near).any()
+    up.ground_margin_m = None
+    assert np.array_equal((up.predict(low).range[0] > 0) & (kind != MEASURED), confident)
+
+
+def test_the_ground_margin_option_reaches_the_policy(kitti_scan, tmp_path):
+    """``--ground-margin none`` lifts the ground bound (more points), a small margin keeps fewer: the CLI sets what
+    ``Upsampler.ground_margin_m`` does."""
+    src = tmp_path / "scan.bin"
+    keep_rows(kitti_scan, SENSOR, 4).tofile(src)
+    counts = {}
+    for margin in ("none", "0.3", "0.05"):
+        out = tmp_path / f"o{margin}"
+        assert main(["upsample", str(src), "-o", str(out), "--model", "bilinear_skip", "--ground-margin", margin]) == 0
+        counts[margin] = len(read_scan(out / "scan.bin"))
+    up = Upsampler.load("bilinear_skip")
+    up.ground_margin_m = 0.3
+    assert counts["0.3"] == len(up.upsample(read_scan(src)))
+    assert counts["none"] > counts["0.3"] > counts["0.05"]

@@ -48,24 +48,36 @@ def load_upsampler(spec: str, **kwargs) -> "Upsampler":
 
 def add_output_policy(p: argparse.ArgumentParser) -> None:
     """``--keep`` and ``--range``: the output policy of :class:`flashsr.infer.Upsampler` (upsample, stream)."""
+    from flashsr.confidence import GROUND_MARGIN_M
     from flashsr.infer import KEEP_CONFIDENT
 
     p.add_argument("--keep", default="confident", metavar="POLICY",
                    help="predicted points emitted: 'confident' (default: confidence >= "
-                        f"{KEEP_CONFIDENT}, chosen by the downstream odometry benchmark, within the measured "
-                        "vertical field of view), a threshold in [0, 1], or 'all' (every prediction)")
+                        f"{KEEP_CONFIDENT}, agreeing with the interpolation, within the measured vertical field "
+                        "of view and, for models with a ground margin, on the smoothest surfaces or near the "
+                        "ground; chosen by the downstream odometry benchmark), a threshold in [0, 1], or 'all' "
+                        "(every prediction)")
+    p.add_argument("--ground-margin", default=None, metavar="M|none",
+                   help="the 'confident' policy's ground band: off the smoothest surfaces emit only points less "
+                        "than M metres above the scan's ground level; 'none': no bound (default: the model's, "
+                        f"{GROUND_MARGIN_M} m, none for the shipped KITTI models)")
     p.add_argument("--range", nargs=2, type=float, default=None, metavar=("MIN", "MAX"),
                    help="emit predicted points from MIN to MAX metres (default: the model's training window, "
                         "2-80 m for the shipped models, else the sensor's own range, e.g. an Ouster's)")
 
 
 def apply_output_policy(upsampler: "Upsampler", args: argparse.Namespace) -> None:
-    """Set ``--keep`` and ``--range`` on ``upsampler`` (whose setters check them); a value that does not fit is a
-    :class:`UsageError`."""
+    """Set ``--keep``, ``--ground-margin`` and ``--range`` on ``upsampler`` (whose setters check them); a value that
+    does not fit is a :class:`UsageError`."""
     try:
         upsampler.keep = args.keep
     except ValueError as e:
         raise UsageError(f"--keep {args.keep}: {first_line(e)}") from None
+    if args.ground_margin is not None:
+        try:
+            upsampler.ground_margin_m = None if args.ground_margin == "none" else float(args.ground_margin)
+        except ValueError as e:
+            raise UsageError(f"--ground-margin {args.ground_margin}: {first_line(e)}") from None
     if args.range is not None:
         try:
             upsampler.valid_range = args.range
