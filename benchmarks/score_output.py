@@ -41,14 +41,12 @@ def main() -> None:
             gt = project(points, sensor).range
             low = project(keep_rows(points, sensor, 4), sensor.low_res(4)).range
             raw, _ = up.predict_raw(torch.from_numpy(low[None]))
-            for protocol in ("tulip", "valid"):
-                rows.setdefault(("raw", protocol), []).append(
-                    {**evaluate_frame(raw[0], gt, sensor, protocol, 4), "n": int((raw[0] > 0).sum())})
-            for keep in args.keep:
-                out = up.predict(low, keep=keep).range[0]
+            outputs = {"raw": raw[0].numpy()} | {f"keep={keep}": up.finish(low[None], raw, keep=keep).range[0]
+                                                 for keep in args.keep}
+            for output, image in outputs.items():
                 for protocol in ("tulip", "valid"):
-                    rows.setdefault((f"keep={keep}", protocol), []).append(
-                        {**evaluate_frame(out, gt, sensor, protocol, 4), "n": int((out > 0).sum())})
+                    rows.setdefault((output, protocol), []).append(
+                        {**evaluate_frame(image, gt, sensor, protocol, 4), "n": int((image > 0).sum())})
         for (output, protocol), frames in rows.items():
             mean = {k: float(np.mean([f[k] for f in frames])) for k in (*METRICS, "n")}
             print(f"| `{name}` | {output} | {protocol} | {mean['n']:,.0f} px | " +
