@@ -44,13 +44,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from calibrate_confidence import simulated_sensor  # noqa: E402
 
 from flashsr.data import real_data_root
-from flashsr.infer import KEEP_CONFIDENT, Upsampler, keep_rows
+from flashsr.infer import KEEP_CONFIDENT, Upsampler, keep_rows, low_res_input
 from flashsr.io import read_scan
 from flashsr.odometry import (ate_rmse, kiss_icp_poses, kitti_drive, map_chamfer, read_kitti_poses, refine_poses, rpe,
                               world_map)
@@ -71,7 +72,10 @@ def load_drive(spec: str, sensor: str, workdir: Path,
 
         _, pcap, poses = spec.split(":")
         scans = [rot.points[:, :4] for rot in open_capture(pcap)]
-        return Path(pcap).name, scans, read_kitti_poses(poses)[:len(scans)]
+        ref = read_kitti_poses(poses)
+        if len(ref) < len(scans):
+            raise SystemExit(f"{poses}: {len(ref)} poses for the {len(scans)} complete rotations of {pcap}")
+        return Path(pcap).name, scans, ref[:len(scans)]
     name = spec
     if spec.startswith("sim:"):
         seed, frames = (spec.split(":")[1:] + ["100"])[:2]
@@ -82,6 +86,19 @@ def load_drive(spec: str, sensor: str, workdir: Path,
     files, poses = kitti_drive(spec)
     start, stop = window
     return name, [read_scan(f) for f in files[start:stop]], poses[start:stop]
+
+
+def policy_clouds(up: Upsampler, scans: list[np.ndarray], keeps: list[str]) -> dict[str, list[np.ndarray]]:
+    """Each output policy's clouds of high-res ``scans`` (rows ``offset::factor`` as the input), as
+    ``up.upsample(scan, drop_beams=up.factor, keep=keep)`` gives them, with the model run once per scan."""
+    out: dict[str, list[np.ndarray]] = {keep: [] for keep in keeps}
+    for scan in scans:
+        points, low = low_res_input(scan, up.sensor, up.factor, up.offset, drop_beams=up.factor)
+        raw, _ = up.predict_raw(torch.from_numpy(low[None]))
+        for keep in keeps:
+            pred = up.finish(low[None], raw, keep=keep)
+            out[keep].append(up.merge_points(points, pred.range[0], pred.confidence[0], None, up.sensor))
+    return out
 
 
 def shuffled(cloud: np.ndarray, n_measured: int, rng: np.random.Generator) -> np.ndarray:
@@ -147,8 +164,7 @@ def main() -> None:
             base = report("low-res input (rows 0::4)", low, [len(s) for s in low])
             verdicts = []
             for model, up in ups.items():
-                for keep in args.keep:
-                    dense = [up.upsample(s, drop_beams=4, keep=keep) for s in scans]
+                for keep, dense in policy_clouds(up, scans, args.keep).items():
                     label = f"`{model}` keep={keep}" + (f" ({KEEP_CONFIDENT})" if keep == "confident" else "")
                     verdicts.append(f"{label} {_verdict(report(label, dense, [len(s) for s in low]), base)}")
             if not (high["ate"] < base["ate"] and high["rpe"] < base["rpe"]):

@@ -32,3 +32,37 @@ def test_a_folder_drive_takes_the_frames_window(tmp_path):
     assert name == "sim:2:4" and len(scans) == 4 and poses.shape == (4, 4, 4)
     _, window, part = load_drive(str(tmp_path / "sim2"), "vlp16-x4", tmp_path, (1, 3))
     assert len(window) == 2 and (window[0] == scans[1]).all() and (part == poses[1:3]).all()
+
+
+def _bench():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import bench_downstream
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    return bench_downstream
+
+
+def test_the_policies_clouds_are_what_upsample_gives(tmp_path):
+    import numpy as np
+
+    from flashsr.infer import Upsampler
+
+    bench = _bench()
+    _, scans, _ = bench.load_drive("sim:4:2", "hdl64e-kitti", tmp_path)
+    up = Upsampler.load("tulip_tiny")
+    keeps = ["all", "confident", "0.5"]
+    clouds = bench.policy_clouds(up, scans, keeps)
+    for keep in keeps:
+        for scan, cloud in zip(scans, clouds[keep]):
+            assert np.array_equal(cloud, up.upsample(scan, drop_beams=4, keep=keep))
+    assert len(clouds["confident"][0]) < len(clouds["all"][0])
+
+
+def test_a_capture_whose_poses_file_is_short_is_refused(tmp_path, real_data):
+    pytest.importorskip("ouster.sdk", reason="ouster-sdk (the sensors extra) is not installed")
+    pcap = real_data / "pcap" / "OS-1-128_v2.3.0_1024x10_lb_n3.pcap"
+    poses = tmp_path / "short_poses.txt"
+    poses.write_text("1 0 0 0 0 1 0 0 0 0 1 0\n")
+    with pytest.raises(SystemExit, match="1 poses for the 3 complete rotations"):
+        _bench().load_drive(f"capture:{pcap}:{poses}", "os1-128", tmp_path)
