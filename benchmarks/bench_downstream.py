@@ -139,39 +139,74 @@ def main() -> None:
     ups = {m: first if i == 0 else Upsampler.load(m, sensor=first.sensor) for i, m in enumerate(args.models)}
     simulated = simulated_sensor(first.sensor)
     with tempfile.TemporaryDirectory() as tmp:
-        for spec in args.drives:
-            name, scans, ref = load_drive(spec, simulated, Path(tmp), _window(args.frames))
-            source = "poses file" if ref is not None else "fine registration of the high-res scans"
-            ref_est = ref if ref is not None else refine_poses(scans, kiss_icp_poses(scans))
-            hi_map = world_map(scans, ref_est) if args.map else None
-            print(f"\n## {name}: {len(scans)} frames, reference: {source}")
-            extra = ("", "") if hi_map is None else (" map CD m² |", "---|")
-            print("| input | points / frame | ATE RMSE m | RPE m / frame |" + extra[0])
-            print("|---|---|---|---|" + extra[1])
+        drives = [bench_drive(spec, ups, args, simulated, Path(tmp)) for spec in args.drives]
+    if len(drives) > 1:
+        print_pooled(drives)
 
-            def report(label: str, clouds: list[np.ndarray], measured: list[int]) -> dict:
-                t = time.perf_counter()
-                r = score(clouds, measured, ref_est, args.orders, hi_map)
-                cd = f" {r['map_cd']:.4f} |" if "map_cd" in r else ""
-                print(f"| {label} | {r['points']:,.0f} | {r['ate']:.4f} ± {r['ate_std']:.4f} | "
-                      f"{r['rpe']:.4f} ± {r['rpe_std']:.4f} |{cd}", flush=True)
-                tqdm.write(f"  ({label}: {time.perf_counter() - t:.0f} s)", file=sys.stderr)
-                return r
 
-            sensor = next(iter(ups.values())).sensor
-            high = report("high-res scan", scans, [len(s) for s in scans])
-            low = [keep_rows(s, sensor, 4) for s in scans]
-            base = report("low-res input (rows 0::4)", low, [len(s) for s in low])
-            verdicts = []
-            for model, up in ups.items():
-                for keep, dense in policy_clouds(up, scans, args.keep).items():
-                    label = f"`{model}` keep={keep}" + (f" ({KEEP_CONFIDENT})" if keep == "confident" else "")
-                    verdicts.append(f"{label} {_verdict(report(label, dense, [len(s) for s in low]), base)}")
-            if not (high["ate"] < base["ate"] and high["rpe"] < base["rpe"]):
-                print("\nThe high-res scan itself does not beat the input on ATE and RPE here: this drive cannot "
-                      "judge an up-sampling.")
-            print("\nAgainst the input (ATE and RPE no worse, at least 2x its points):\n" +
-                  "\n".join(f"- {v}" for v in verdicts))
+HIGH, LOW = "high-res scan", "low-res input (rows 0::4)"
+
+
+def bench_drive(spec: str, ups: dict[str, Upsampler], args: argparse.Namespace, simulated: str,
+                workdir: Path) -> dict[str, dict]:
+    """Score every variant on one drive, print its table and verdicts; ``{label: row}`` (:func:`score`)."""
+    name, scans, ref = load_drive(spec, simulated, workdir, _window(args.frames))
+    source = "poses file" if ref is not None else "fine registration of the high-res scans"
+    ref_est = ref if ref is not None else refine_poses(scans, kiss_icp_poses(scans))
+    hi_map = world_map(scans, ref_est) if args.map else None
+    print(f"\n## {name}: {len(scans)} frames, reference: {source}")
+    extra = ("", "") if hi_map is None else (" map CD m² |", "---|")
+    print("| input | points / frame | ATE RMSE m | RPE m / frame |" + extra[0])
+    print("|---|---|---|---|" + extra[1])
+    rows: dict[str, dict] = {}
+
+    def report(label: str, clouds: list[np.ndarray], measured: list[int]) -> None:
+        t = time.perf_counter()
+        r = rows[label] = score(clouds, measured, ref_est, args.orders, hi_map)
+        cd = f" {r['map_cd']:.4f} |" if "map_cd" in r else ""
+        print(f"| {label} | {r['points']:,.0f} | {r['ate']:.4f} ± {r['ate_std']:.4f} | "
+              f"{r['rpe']:.4f} ± {r['rpe_std']:.4f} |{cd}", flush=True)
+        tqdm.write(f"  ({label}: {time.perf_counter() - t:.0f} s)", file=sys.stderr)
+
+    sensor = next(iter(ups.values())).sensor
+    report(HIGH, scans, [len(s) for s in scans])
+    low = [keep_rows(s, sensor, 4) for s in scans]
+    report(LOW, low, [len(s) for s in low])
+    for model, up in ups.items():
+        for keep, dense in policy_clouds(up, scans, args.keep).items():
+            report(f"`{model}` keep={keep}" + (f" ({KEEP_CONFIDENT})" if keep == "confident" else ""), dense,
+                   [len(s) for s in low])
+    if not _judges(rows):
+        print("\nThe high-res scan itself does not beat the input on ATE and RPE here: this drive cannot "
+              "judge an up-sampling.")
+    _print_verdicts(rows)
+    return rows
+
+
+def print_pooled(drives: list[dict[str, dict]]) -> None:
+    """The mean of every variant's row over all drives and over the drives that can judge (:func:`_judges`),
+    each with its verdicts: one check on all the consecutive data, less noisy than any one drive's."""
+    judging = [d for d in drives if _judges(d)]
+    for title, group in ((f"all {len(drives)} drives", drives), (f"the {len(judging)} drives that can judge",
+                                                                 judging)):
+        if not group:
+            continue
+        print(f"\n## Mean over {title}\n| input | points / frame | ATE RMSE m | RPE m / frame |\n|---|---|---|---|")
+        pooled = {label: {k: float(np.mean([d[label][k] for d in group])) for k in ("points", "ate", "rpe")}
+                  for label in group[0]}
+        for label, r in pooled.items():
+            print(f"| {label} | {r['points']:,.0f} | {r['ate']:.4f} | {r['rpe']:.4f} |")
+        _print_verdicts(pooled)
+
+
+def _judges(rows: dict[str, dict]) -> bool:
+    """Whether a drive can judge an up-sampling: its high-res scan beats the input on ATE and RPE."""
+    return rows[HIGH]["ate"] < rows[LOW]["ate"] and rows[HIGH]["rpe"] < rows[LOW]["rpe"]
+
+
+def _print_verdicts(rows: dict[str, dict]) -> None:
+    print("\nAgainst the input (ATE and RPE no worse, at least 2x its points):\n" +
+          "\n".join(f"- {label} {_verdict(r, rows[LOW])}" for label, r in rows.items() if label not in (HIGH, LOW)))
 
 
 def _window(text: str) -> tuple[int | None, int | None]:

@@ -15,7 +15,8 @@ Each kind has two values: for predictions that agree with the strongest interpol
 that depart from the interpolation are what hurt a robot's odometry most (``benchmarks/README.md``, "Downstream").
 
 The output policy also asks where a point lies: :func:`ground_level` reads a scan's ground level from its
-measured points and :func:`near_ground` marks the predicted points close above it (:mod:`flashsr.infer`).
+measured points, :func:`near_ground` marks the predicted points close above it and :func:`ground_brackets` the
+brackets whose two measured points both lie on it (:mod:`flashsr.infer`).
 
 Measured points have confidence 1. Each value is the fraction of predicted points of that kind that land within
 :attr:`ConfidenceTable.tolerance_m` of the true range *and* where the sensor has a return, measured on simulated
@@ -129,15 +130,42 @@ def near_ground(range_m: np.ndarray, sensor: Sensor, factor: int, offset: int = 
     image = np.asarray(range_m, np.float64)
     if image.ndim != 3 or image.shape[1] != sensor.beams:
         raise ValueError(f"expected (B, {sensor.beams}, W) range images for {sensor.name!r}, got {image.shape}")
-    elev = np.radians(sensor.row_elevations_deg())[:, None]
-    z = image * np.sin(elev) + sensor.row_heights_m()[:, None]
+    z, level = _heights(image, sensor, np.arange(sensor.beams), offset, factor)
+    return z < level[:, None, None] + margin_m
+
+
+def ground_brackets(low_m: np.ndarray, sensor: Sensor, factor: int, offset: int = 0,
+                    margin_m: float = GROUND_MARGIN_M) -> np.ndarray:
+    """``(B, factor*h, W)`` bool: the predicted pixels of *ground brackets*, whose two measured points (of
+    ``(B, h, W)`` measured rows in metres, rows ``offset::factor`` of ``sensor``) both lie less than ``margin_m``
+    above the frame's ground level (as in :func:`near_ground`). On a ground bracket an interpolated point lies on
+    the ground whatever the range jump: its error runs along the ground, not off it."""
+    low = np.asarray(low_m, np.float64)
+    h = low.shape[-2] if low.ndim == 3 else 0
+    if low.ndim != 3 or offset + factor * (h - 1) >= sensor.beams:
+        raise ValueError(f"expected (B, h, W) measured rows {offset}::{factor} of {sensor.name!r}, got {low.shape}")
+    z, level = _heights(low, sensor, np.arange(offset, sensor.beams, factor)[:h], 0, 1)
+    ground = (low > 0) & (z < level[:, None, None] + margin_m)
+    both = ground[:, :-1] & ground[:, 1:]
+    out = np.zeros((len(low), factor * h, low.shape[-1]), bool)
+    for j in range(1, factor):
+        out[:, offset + j:offset + (h - 1) * factor:factor] = both
+    return out
+
+
+def _heights(image: np.ndarray, sensor: Sensor, rows: np.ndarray, offset: int,
+             factor: int) -> tuple[np.ndarray, np.ndarray]:
+    """Heights (m) of the points of ``(B, len(rows), W)`` range images on ``sensor``'s ``rows``, and each frame's
+    ground level ``(B,)`` from the rows ``offset::factor`` of the image (the measured ones)."""
+    elev = np.radians(sensor.row_elevations_deg())[rows][:, None]
+    z = image * np.sin(elev) + sensor.row_heights_m()[rows][:, None]
     horizontal = image * np.cos(elev)
-    out = np.zeros(image.shape, bool)
+    levels = []
     for b in range(len(image)):
         valid = image[b, offset::factor] > 0
         level = _ground_level(z[b, offset::factor][valid], horizontal[b, offset::factor][valid])
-        out[b] = z[b] < (-sensor.mount_height_m if level is None else level) + margin_m
-    return out
+        levels.append(-sensor.mount_height_m if level is None else level)
+    return z, np.asarray(levels)
 
 
 def bracket_kind(low_m: np.ndarray, factor: int, offset: int = 0) -> np.ndarray:

@@ -18,7 +18,9 @@ Decisions:
   :data:`KEEP_CONFIDENT` on which the model and the strongest interpolation agree
   (:func:`flashsr.confidence.departs_from`) and, where the model has a ground margin (``ground_margin_m``; the
   shipped KITTI models have none), only those on the smoothest brackets (:data:`flashsr.confidence.SMOOTH`) or
-  near the ground (:func:`flashsr.confidence.near_ground`): the policy chosen by the downstream odometry
+  near the ground (:func:`flashsr.confidence.near_ground`), and, where the model has ``ground_brackets`` on
+  (the default model), also the agreeing points of ground brackets whatever their confidence
+  (:func:`flashsr.confidence.ground_brackets`): the policy chosen by the downstream odometry
   benchmark (``benchmarks/bench_downstream.py``, ``benchmarks/README.md`` "Downstream": points that depart from
   the interpolation made KISS-ICP worse even where they were more often right, and confident points off the
   ground and the smoothest surfaces made simulated drives drift); a number emits the points with
@@ -51,7 +53,7 @@ import torch
 from torch import nn
 
 from flashsr.confidence import (BEYOND, DEFAULT_TABLE, GROUND_MARGIN_M, SMOOTH, ConfidenceTable, bracket_kind,
-                                departs_from, near_ground)
+                                departs_from, ground_brackets, near_ground)
 from flashsr.errors import UsageError, first_line
 from flashsr.io import ScanFileError
 from flashsr.models import create_model, is_learned, list_models, load_model, read_meta
@@ -251,6 +253,9 @@ class Upsampler:
             :func:`flashsr.confidence.near_ground`): off the smoothest brackets only points less than this above
             the scan's ground level are emitted; None: no such bound. Shipped models: the catalogue's
             ``ground_margin_m`` where it gives one (None for the KITTI models).
+        ground_brackets: whether the ``"confident"`` policy also emits the agreeing points of ground brackets
+            (:func:`flashsr.confidence.ground_brackets`), whatever their confidence. Shipped models: the
+            catalogue's ``ground_brackets``.
     """
 
     def __init__(self, model: nn.Module, *, sensor: "Sensor | str | dict" = DEFAULT_SENSOR,
@@ -259,7 +264,7 @@ class Upsampler:
                  input_window: tuple[float, float] | None = None, encoding: str = "log",
                  edge_filter: float | None = None, keep: "str | float" = "confident",
                  confidence: ConfidenceTable = DEFAULT_TABLE,
-                 ground_margin_m: float | None = GROUND_MARGIN_M) -> None:
+                 ground_margin_m: float | None = GROUND_MARGIN_M, ground_brackets: bool = False) -> None:
         self.device = torch.device(device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device {device!r} requested but CUDA is not available")
@@ -269,6 +274,7 @@ class Upsampler:
         self.offset, self.amp = offset, amp
         self.valid_range, self.input_window = valid_range, input_window
         self.keep, self.confidence, self.ground_margin_m = keep, confidence, ground_margin_m
+        self.ground_brackets = bool(ground_brackets)
         self.encoding = check_encoding(encoding)
         self.edge_filter = edge_filter
         self._compiled: nn.Module | None = None
@@ -416,6 +422,7 @@ class Upsampler:
             if (table := shipped_models()[name].get("confidence")) is not None:
                 up.confidence = ConfidenceTable.from_dict(table)
             up.ground_margin_m = shipped_models()[name].get("ground_margin_m", GROUND_MARGIN_M)
+            up.ground_brackets = bool(shipped_models()[name].get("ground_brackets", False))
             return up
         if name in BASELINES:
             return cls.from_name(name, device=device, amp=amp, sensor=sensor or DEFAULT_SENSOR)
@@ -505,6 +512,8 @@ class Upsampler:
                 drop |= departs
                 if self.ground_margin_m is not None:
                     drop |= (kind != SMOOTH) & ~self._near_ground(pred, low_m, sensor or self.sensor)
+                if self.ground_brackets:
+                    drop &= departs | ~ground_brackets(low_m, sensor or self.sensor, self.factor, self.offset)
             pred[drop] = 0.0
         pred[:, self.offset::self.factor] = low_m
         confidence[pred <= 0] = 0.0

@@ -8,18 +8,26 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_the_downstream_benchmark_scores_a_simulated_drive_and_says_what_passes(tmp_path):
+def test_the_downstream_benchmark_scores_simulated_drives_and_says_what_passes(tmp_path):
     pytest.importorskip("kiss_icp", reason="kiss-icp (the downstream extra) is not installed")
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_downstream.py"), "--drives", "sim:1:3",
-                          "--models", "bilinear_skip", "--keep", "all", "--orders", "1"],
+                          "sim:2:3", "--models", "bilinear_skip", "--keep", "all", "--orders", "1"],
                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
-    assert "## sim:1:3: 3 frames, reference: poses file" in out.stdout
-    rows = [line for line in out.stdout.splitlines() if line.startswith("| ")]
+    text = out.stdout
+    assert "## sim:1:3: 3 frames, reference: poses file" in text and "## sim:2:3: 3 frames" in text
+    first = text.split("## sim:2:3")[0]
+    rows = [line for line in first.splitlines() if line.startswith("| ")]
     assert [r.split("|")[1].strip() for r in rows[1:]] == ["high-res scan", "low-res input (rows 0::4)",
                                                           "`bilinear_skip` keep=all"]
-    verdict = out.stdout.splitlines()[-1]
+    verdict = first.strip().splitlines()[-1]
     assert verdict.startswith("- `bilinear_skip` keep=all ") and ("passes" in verdict or "fails" in verdict)
+    pooled = text.split("## Mean over all 2 drives")[1].split("## Mean over")[0]
+    cells = {r.split("|")[1].strip(): r.split("|")[2:5] for r in pooled.splitlines() if r.startswith("| ")}
+    per_drive = [{r.split("|")[1].strip(): r.split("|")[2:5] for r in part.splitlines() if r.startswith("| `")}
+                 for part in text.split("## Mean over")[0].split("## sim:")[1:]]
+    ates = [float(d["`bilinear_skip` keep=all"][1].split("±")[0]) for d in per_drive]
+    assert float(cells["`bilinear_skip` keep=all"][1]) == pytest.approx(sum(ates) / 2, abs=1e-4)
 
 
 def test_a_folder_drive_takes_the_frames_window(tmp_path):

@@ -5,7 +5,8 @@ import torch
 
 from flashsr.cli import main
 from flashsr.confidence import (BEYOND, DEFAULT_TABLE, JUMP_EDGES, KINDS, MEASURED, OPEN, SMOOTH, ConfidenceTable,
-                                bracket_kind, calibrate, departs_from, ground_level, near_ground)
+                                bracket_kind, calibrate, departs_from, ground_brackets, ground_level,
+                                near_ground)
 from flashsr.infer import Upsampler, keep_rows
 from flashsr.io import ScanFileError, read_scan
 from flashsr.models import create_model
@@ -93,8 +94,8 @@ def test_default_table_is_calibrated_on_the_real_kitti_scans_within_a_tolerance(
 
 def test_keep_all_is_the_unfiltered_prediction_and_the_default_a_subset(kitti_scan):
     """``keep="all"`` emits every prediction in 2-80 m (the output before the policy existed: the merge of the
-    unfiltered image), the default policy a subset with confidence >= the threshold and no row outside the
-    measured ones."""
+    unfiltered image), the default policy a subset with confidence >= the threshold (or on ground brackets,
+    ``tulip_tiny``'s ``ground_brackets``) and no row outside the measured ones."""
     up = Upsampler.load("tulip_tiny")
     low_points = keep_rows(kitti_scan, SENSOR, 4)
     low = project(low_points, SENSOR.low_res(4)).range
@@ -107,7 +108,9 @@ def test_keep_all_is_the_unfiltered_prediction_and_the_default_a_subset(kitti_sc
     assert np.array_equal(out_all[len(low_points):, :3], new)  # bit for bit: the output before the policy
     out = up.upsample(kitti_scan, drop_beams=4)
     predicted = out[len(low_points):]
-    assert len(predicted) < len(new) and (predicted[:, -1] >= 0.7).all()
+    assert len(predicted) < len(new) and (predicted[:, -1] >= 0.7).mean() > 0.9
+    up.ground_brackets = False
+    assert (up.upsample(kitti_scan, drop_beams=4)[len(low_points):, -1] >= 0.7).all()
     elev = np.degrees(np.arctan2(predicted[:, 2], np.hypot(predicted[:, 0], predicted[:, 1])))
     top = SENSOR.low_res(4).row_elevations_deg().max()
     assert elev.max() <= top + 1e-3 < np.degrees(np.arctan2(new[:, 2], np.hypot(new[:, 0], new[:, 1]))).max()
@@ -220,6 +223,46 @@ def test_the_confident_policy_emits_smooth_or_ground_points_and_without_a_margin
     assert (emitted & (kind != SMOOTH)).any() and (emitted & (kind == SMOOTH) & ~near).any()
     up.ground_margin_m = None
     assert np.array_equal((up.predict(low).range[0] > 0) & (kind != MEASURED), confident)
+
+
+def test_ground_brackets_are_those_whose_two_measured_points_are_near_the_ground(kitti_scan):
+    low = project(keep_rows(kitti_scan, SENSOR, 4), SENSOR.low_res(4)).range
+    got = ground_brackets(low[None], SENSOR, 4, margin_m=0.3)[0]
+    level = ground_level(unproject(low, SENSOR.low_res(4)))
+    rows = np.arange(0, SENSOR.beams, 4)
+    elev, height = np.radians(SENSOR.row_elevations_deg())[rows], SENSOR.row_heights_m()[rows]
+    want = np.zeros_like(got)
+    for i in range(len(rows) - 1):  # slow reference: each bracket's two measured points, one column at a time
+        for c in range(low.shape[1]):
+            a, b = low[i, c], low[i + 1, c]
+            on = [r > 0 and r * np.sin(e) + z0 < level + 0.3 for r, e, z0 in
+                  ((a, elev[i], height[i]), (b, elev[i + 1], height[i + 1]))]
+            want[4 * i + 1:4 * i + 4, c] = all(on)
+    assert got.any() and np.array_equal(got, want)
+    assert not got[0::4].any() and not got[61:].any()  # measured rows and the rows beyond the bottom beam
+
+
+def test_ground_brackets_add_their_agreeing_points_to_the_confident_policy(kitti_scan, tmp_path):
+    up = Upsampler.load("tulip_tiny")
+    assert up.ground_brackets and not Upsampler.load("flash_small").ground_brackets
+    low = project(keep_rows(kitti_scan, SENSOR, 4), SENSOR.low_res(4)).range
+    raw = up.predict(low, keep="all").range[0]
+    up.ground_brackets = False
+    without = up.predict(low).range[0] > 0
+    up.ground_brackets = True
+    with_ = up.predict(low).range[0] > 0
+    agree = ~departs_from(raw, up.interpolation(low[None])[0]) & (raw > 0)
+    assert np.array_equal(with_, without | (ground_brackets(low[None], SENSOR, 4)[0] & agree))
+    assert (with_ & ~without).sum() > 100
+    src = tmp_path / "scan.bin"
+    keep_rows(kitti_scan, SENSOR, 4).tofile(src)
+    counts = {}
+    for flag in ("on", "off"):
+        assert main(["upsample", str(src), "-o", str(tmp_path / flag), "--model", "tulip_tiny",
+                     "--ground-brackets", flag]) == 0
+        counts[flag] = len(read_scan(tmp_path / flag / "scan.bin"))
+    assert counts["on"] == len(keep_rows(kitti_scan, SENSOR, 4)) + int((with_ & (np.arange(64) % 4 != 0)[:, None]).sum())
+    assert counts["on"] > counts["off"]
 
 
 def test_the_ground_margin_option_reaches_the_policy(kitti_scan, tmp_path):

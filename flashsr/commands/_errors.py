@@ -61,13 +61,17 @@ def add_output_policy(p: argparse.ArgumentParser) -> None:
                    help="the 'confident' policy's ground band: off the smoothest surfaces emit only points less "
                         "than M metres above the scan's ground level; 'none': no bound (default: the model's, "
                         f"{GROUND_MARGIN_M} m, none for the shipped KITTI models)")
+    p.add_argument("--ground-brackets", default=None, choices=("on", "off"),
+                   help="'on': the 'confident' policy also emits the points between two measured ground points "
+                        f"(both less than {GROUND_MARGIN_M} m above the ground level) that agree with the "
+                        "interpolation, whatever their confidence (default: the model's, on for tulip_tiny)")
     p.add_argument("--range", nargs=2, type=float, default=None, metavar=("MIN", "MAX"),
                    help="emit predicted points from MIN to MAX metres (default: the model's training window, "
                         "2-80 m for the shipped models, else the sensor's own range, e.g. an Ouster's)")
 
 
 def apply_output_policy(upsampler: "Upsampler", args: argparse.Namespace) -> None:
-    """Set ``--keep``, ``--ground-margin`` and ``--range`` on ``upsampler`` (whose setters check them); a value that
+    """Set ``--keep``, ``--ground-margin``, ``--ground-brackets`` and ``--range`` on ``upsampler`` (whose setters check them); a value that
     does not fit is a :class:`UsageError`."""
     try:
         upsampler.keep = args.keep
@@ -78,6 +82,8 @@ def apply_output_policy(upsampler: "Upsampler", args: argparse.Namespace) -> Non
             upsampler.ground_margin_m = None if args.ground_margin == "none" else float(args.ground_margin)
         except ValueError as e:
             raise UsageError(f"--ground-margin {args.ground_margin}: {first_line(e)}") from None
+    if args.ground_brackets is not None:
+        upsampler.ground_brackets = args.ground_brackets == "on"
     if args.range is not None:
         try:
             upsampler.valid_range = args.range
