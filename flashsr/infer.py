@@ -19,7 +19,7 @@ Decisions:
   (:func:`flashsr.confidence.departs_from`) and, where the model has a ground margin (``ground_margin_m``; the
   shipped KITTI models have none), only those on the smoothest brackets (:data:`flashsr.confidence.SMOOTH`) or
   near the ground (:func:`flashsr.confidence.near_ground`), and, where the model has ``ground_brackets`` on
-  (the default model), also the agreeing points of ground brackets whatever their confidence
+  (``tulip_tiny``, ``tulip_tiny_os1-128``), also the agreeing points of ground brackets whatever their confidence
   (:func:`flashsr.confidence.ground_brackets`): the policy chosen by the downstream odometry
   benchmark (``benchmarks/bench_downstream.py``, ``benchmarks/README.md`` "Downstream": points that depart from
   the interpolation made KISS-ICP worse even where they were more often right, and confident points off the
