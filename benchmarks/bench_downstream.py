@@ -4,7 +4,8 @@ For each drive (consecutive scans plus reference poses) every input variant is f
 (:func:`flashsr.odometry.kiss_icp_poses`: deskew off, voxel 1.0 m, range 2-100 m) and its trajectory scored
 against the reference: ATE RMSE (m, after rigid alignment) and RPE (m / frame) (:mod:`flashsr.odometry`).
 Variants: the high-res scan, the low-res input (rows ``0::4``), and each model (interpolations, shipped models)
-under each output policy (``keep``: ``all`` or a confidence threshold; the default policy is ``confident``).
+under each output policy (``keep``: ``all`` or a confidence threshold; the default policy is ``confident``),
+the confident policy with the model's own ground brackets or, with ``--ground-brackets on off``, both ways.
 
 KISS-ICP keeps the first point of each voxel, so the order of the points alone moves RPE by about 10 %. Each
 variant is therefore run ``--orders`` times, the measured points and the predicted points each shuffled with
@@ -128,6 +129,9 @@ def main() -> None:
     p.add_argument("--drives", nargs="+", default=["kitti-real", "sim:7", "sim:11"])
     p.add_argument("--models", nargs="+", default=["bilinear_skip", "tulip_tiny"])
     p.add_argument("--keep", nargs="+", default=["all", "confident"], help="output policies to compare")
+    p.add_argument("--ground-brackets", nargs="+", default=["model"], choices=("model", "on", "off"),
+                   help="the confident policy's ground brackets for each model: its own (default), on or off "
+                        "(several: one variant each)")
     p.add_argument("--orders", type=int, default=5, help="point orders per variant (mean and std reported)")
     p.add_argument("--map", action="store_true", help="also the map Chamfer distance (drives with poses)")
     p.add_argument("--frames", default=":", metavar="START:STOP",
@@ -173,9 +177,15 @@ def bench_drive(spec: str, ups: dict[str, Upsampler], args: argparse.Namespace, 
     low = [keep_rows(s, sensor, 4) for s in scans]
     report(LOW, low, [len(s) for s in low])
     for model, up in ups.items():
-        for keep, dense in policy_clouds(up, scans, args.keep).items():
-            report(f"`{model}` keep={keep}" + (f" ({KEEP_CONFIDENT})" if keep == "confident" else ""), dense,
-                   [len(s) for s in low])
+        own = up.ground_brackets
+        for i, brackets in enumerate(args.ground_brackets):  # ground brackets matter to "confident" only
+            keeps = args.keep if i == 0 else [k for k in args.keep if k == "confident"]
+            up.ground_brackets = own if brackets == "model" else brackets == "on"
+            tag = "" if brackets == "model" else f", ground brackets {brackets}"
+            for keep, dense in policy_clouds(up, scans, keeps).items():
+                report(f"`{model}` keep={keep}" + (f" ({KEEP_CONFIDENT}{tag})" if keep == "confident" else ""),
+                       dense, [len(s) for s in low])
+        up.ground_brackets = own
     if not _judges(rows):
         print("\nThe high-res scan itself does not beat the input on ATE and RPE here: this drive cannot "
               "judge an up-sampling.")

@@ -74,3 +74,18 @@ def test_a_capture_whose_poses_file_is_short_is_refused(tmp_path, real_data):
     poses.write_text("1 0 0 0 0 1 0 0 0 0 1 0\n")
     with pytest.raises(SystemExit, match="1 poses for the 3 complete rotations"):
         _bench().load_drive(f"capture:{pcap}:{poses}", "os1-128", tmp_path)
+
+
+def test_the_ground_brackets_option_gives_one_confident_variant_each(tmp_path):
+    pytest.importorskip("kiss_icp", reason="kiss-icp (the downstream extra) is not installed")
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_downstream.py"), "--drives", "sim:1:3",
+                          "--models", "tulip_tiny", "--keep", "all", "confident", "--ground-brackets", "model",
+                          "off", "--orders", "1"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    labels = [r.split("|")[1].strip() for r in out.stdout.splitlines() if r.startswith("| `")]
+    assert labels == ["`tulip_tiny` keep=all", "`tulip_tiny` keep=confident (0.7)",
+                      "`tulip_tiny` keep=confident (0.7, ground brackets off)"]
+    points = {r.split("|")[1].strip(): float(r.split("|")[2].replace(",", "")) for r in out.stdout.splitlines()
+              if r.startswith("| `")}
+    on, off = "`tulip_tiny` keep=confident (0.7)", "`tulip_tiny` keep=confident (0.7, ground brackets off)"
+    assert points[on] > points[off]

@@ -261,7 +261,8 @@ def test_ground_brackets_add_their_agreeing_points_to_the_confident_policy(kitti
         assert main(["upsample", str(src), "-o", str(tmp_path / flag), "--model", "tulip_tiny",
                      "--ground-brackets", flag]) == 0
         counts[flag] = len(read_scan(tmp_path / flag / "scan.bin"))
-    assert counts["on"] == len(keep_rows(kitti_scan, SENSOR, 4)) + int((with_ & (np.arange(64) % 4 != 0)[:, None]).sum())
+    predicted_rows = (np.arange(SENSOR.beams) % 4 != 0)[:, None]
+    assert counts["on"] == len(keep_rows(kitti_scan, SENSOR, 4)) + int((with_ & predicted_rows).sum())
     assert counts["on"] > counts["off"]
 
 

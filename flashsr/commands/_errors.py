@@ -64,15 +64,16 @@ def add_output_policy(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ground-brackets", default=None, choices=("on", "off"),
                    help="'on': the 'confident' policy also emits the points between two measured ground points "
                         f"(both less than {GROUND_MARGIN_M} m above the ground level) that agree with the "
-                        "interpolation, whatever their confidence (default: the model's, on for tulip_tiny and tulip_tiny_os1-128)")
+                        "interpolation, whatever their confidence (default: the model's, on for tulip_tiny and "
+                        "tulip_tiny_os1-128)")
     p.add_argument("--range", nargs=2, type=float, default=None, metavar=("MIN", "MAX"),
                    help="emit predicted points from MIN to MAX metres (default: the model's training window, "
                         "2-80 m for the shipped models, else the sensor's own range, e.g. an Ouster's)")
 
 
 def apply_output_policy(upsampler: "Upsampler", args: argparse.Namespace) -> None:
-    """Set ``--keep``, ``--ground-margin``, ``--ground-brackets`` and ``--range`` on ``upsampler`` (whose setters check them); a value that
-    does not fit is a :class:`UsageError`."""
+    """Set ``--keep``, ``--ground-margin``, ``--ground-brackets`` and ``--range`` on ``upsampler`` (whose setters
+    check them); a value that does not fit is a :class:`UsageError`."""
     try:
         upsampler.keep = args.keep
     except ValueError as e:
