@@ -8,6 +8,7 @@ weights (:func:`state_hash`), so a test can check that all ranks ended identical
 """
 from __future__ import annotations
 
+import gc
 import hashlib
 import os
 from dataclasses import dataclass
@@ -49,8 +50,15 @@ def setup(device: str = "auto") -> DistInfo:
     return DistInfo(rank, world, local_rank, dev)
 
 
-def cleanup() -> None:
+def cleanup(ok: bool = True) -> None:
+    """Leave the process group. After a run that ended well (``ok``) every rank first waits for the others; then
+    the collectives' leftovers are freed before the group goes (DDP's reducer holds gloo work objects, and freed
+    during interpreter exit they abort the process: "terminate called without an active exception"). After an
+    error no rank waits: a barrier would wait for ranks that never come."""
     if dist.is_initialized():
+        if ok:
+            dist.barrier()
+        gc.collect()
         dist.destroy_process_group()
 
 

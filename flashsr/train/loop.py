@@ -318,9 +318,12 @@ def train(cfg: Config, resume: bool = False) -> dict[str, Any]:
 
         keep_freed_memory()  # page faults for re-allocated activations cost more than the steps here (README)
     try:
-        return _train(cfg, resume, info)
-    finally:
-        distributed.cleanup()
+        result = _train(cfg, resume, info)
+    except BaseException:
+        distributed.cleanup(ok=False)
+        raise
+    distributed.cleanup()
+    return result
 
 
 @dataclasses.dataclass
