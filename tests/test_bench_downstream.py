@@ -1,4 +1,4 @@
-"""benchmarks/bench_downstream.py end to end on a tiny simulated drive (and the KITTI-folder window)."""
+"""benchmarks/bench_downstream.py: end to end on tiny simulated drives, the folder window, the policies' clouds, the capture poses check."""
 import subprocess
 import sys
 from pathlib import Path
@@ -6,6 +6,15 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _bench():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import bench_downstream
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    return bench_downstream
 
 
 def test_the_downstream_benchmark_scores_simulated_drives_and_says_what_passes(tmp_path):
@@ -31,24 +40,11 @@ def test_the_downstream_benchmark_scores_simulated_drives_and_says_what_passes(t
 
 
 def test_a_folder_drive_takes_the_frames_window(tmp_path):
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        from bench_downstream import load_drive
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
+    load_drive = _bench().load_drive
     name, scans, poses = load_drive("sim:2:4", "vlp16-x4", tmp_path)
     assert name == "sim:2:4" and len(scans) == 4 and poses.shape == (4, 4, 4)
     _, window, part = load_drive(str(tmp_path / "sim2"), "vlp16-x4", tmp_path, (1, 3))
     assert len(window) == 2 and (window[0] == scans[1]).all() and (part == poses[1:3]).all()
-
-
-def _bench():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import bench_downstream
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
-    return bench_downstream
 
 
 def test_the_policies_clouds_are_what_upsample_gives(tmp_path):
