@@ -1,4 +1,5 @@
-"""benchmarks/bench_downstream.py: end to end on tiny simulated drives, the folder window, the policies' clouds, the capture poses check."""
+"""benchmarks/bench_downstream.py: tiny simulated drives end to end, the folder window, the policies' clouds,
+the capture poses check."""
 import subprocess
 import sys
 from pathlib import Path
