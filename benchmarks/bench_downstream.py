@@ -5,7 +5,9 @@ For each drive (consecutive scans plus reference poses) every input variant is f
 against the reference: ATE RMSE (m, after rigid alignment) and RPE (m / frame) (:mod:`flashsr.odometry`).
 Variants: the high-res scan, the low-res input (rows ``0::4``), and each model (interpolations, shipped models)
 under each output policy (``keep``: ``all`` or a confidence threshold; the default policy is ``confident``),
-the confident policy with the model's own ground brackets or, with ``--ground-brackets on off``, both ways.
+the confident policy with the model's own ground brackets or, with ``--ground-brackets on off``, both ways,
+and each policy with its own placement of predicted points or, with ``--placement grid measured``, each
+(:data:`flashsr.infer.PLACEMENTS`).
 
 KISS-ICP keeps the first point of each voxel, so the order of the points alone moves RPE by about 10 %. Each
 variant is therefore run ``--orders`` times, the measured points and the predicted points each shuffled with
@@ -52,7 +54,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from calibrate_confidence import simulated_sensor  # noqa: E402
 
 from flashsr.data import real_data_root
-from flashsr.infer import KEEP_CONFIDENT, Upsampler, keep_rows, low_res_input
+from flashsr.infer import KEEP_CONFIDENT, PLACEMENTS, Upsampler, keep_rows, low_res_input
 from flashsr.io import read_scan
 from flashsr.odometry import (ate_rmse, kiss_icp_poses, kitti_drive, map_chamfer, read_kitti_poses, refine_poses, rpe,
                               world_map)
@@ -95,10 +97,11 @@ def policy_clouds(up: Upsampler, scans: list[np.ndarray], keeps: list[str]) -> d
     out: dict[str, list[np.ndarray]] = {keep: [] for keep in keeps}
     for scan in scans:
         points, low = low_res_input(scan, up.sensor, up.factor, up.offset, drop_beams=up.factor)
-        raw, _ = up.predict_raw(torch.from_numpy(low[None]))
+        raw, _ = up.predict_raw(torch.from_numpy(low.range[None]))
         for keep in keeps:
-            pred = up.finish(low[None], raw, keep=keep)
-            out[keep].append(up.merge_points(points, pred.range[0], pred.confidence[0], None, up.sensor))
+            pred = up.finish(low.range[None], raw, keep=keep)
+            index = low.index if up.placement_of(keep) == "measured" else None
+            out[keep].append(up.merge_points(points, pred.range[0], pred.confidence[0], None, up.sensor, index))
     return out
 
 
@@ -131,6 +134,9 @@ def main() -> None:
     p.add_argument("--keep", nargs="+", default=["all", "confident"], help="output policies to compare")
     p.add_argument("--ground-brackets", nargs="+", default=["model"], choices=("model", "on", "off"),
                    help="the confident policy's ground brackets for each model: its own (default), on or off "
+                        "(several: one variant each)")
+    p.add_argument("--placement", nargs="+", default=["policy"], choices=("policy", *PLACEMENTS),
+                   help="where predicted points go: each policy's own placement (default), or each of these "
                         "(several: one variant each)")
     p.add_argument("--orders", type=int, default=5, help="point orders per variant (mean and std reported)")
     p.add_argument("--map", action="store_true", help="also the map Chamfer distance (drives with poses)")
@@ -178,14 +184,18 @@ def bench_drive(spec: str, ups: dict[str, Upsampler], args: argparse.Namespace, 
     report(LOW, low, [len(s) for s in low])
     for model, up in ups.items():
         own = up.ground_brackets
-        for i, brackets in enumerate(args.ground_brackets):  # ground brackets matter to "confident" only
-            keeps = args.keep if i == 0 else [k for k in args.keep if k == "confident"]
-            up.ground_brackets = own if brackets == "model" else brackets == "on"
-            tag = "" if brackets == "model" else f", ground brackets {brackets}"
-            for keep, dense in policy_clouds(up, scans, keeps).items():
-                report(f"`{model}` keep={keep}" + (f" ({KEEP_CONFIDENT}{tag})" if keep == "confident" else ""),
-                       dense, [len(s) for s in low])
-        up.ground_brackets = own
+        for placement in args.placement:
+            up.placement = None if placement == "policy" else placement
+            for i, brackets in enumerate(args.ground_brackets):  # ground brackets matter to "confident" only
+                keeps = args.keep if i == 0 else [k for k in args.keep if k == "confident"]
+                up.ground_brackets = own if brackets == "model" else brackets == "on"
+                for keep, dense in policy_clouds(up, scans, keeps).items():
+                    notes = [str(KEEP_CONFIDENT)] if keep == "confident" else []
+                    notes += [f"ground brackets {brackets}"] if keep == "confident" and brackets != "model" else []
+                    notes += [f"{placement} placement"] if placement != "policy" else []
+                    report(f"`{model}` keep={keep}" + (f" ({', '.join(notes)})" if notes else ""), dense,
+                           [len(s) for s in low])
+        up.ground_brackets, up.placement = own, None
     if not _judges(rows):
         print("\nThe high-res scan itself does not beat the input on ATE and RPE here: this drive cannot "
               "judge an up-sampling.")

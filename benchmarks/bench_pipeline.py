@@ -47,10 +47,12 @@ def stage_times(up: Upsampler, files: list, rounds: int) -> dict[str, float]:
         for f in files:
             points = timed("read", read_scan, f)
             low = timed("thin", keep_rows, points, sensor, 4)
-            image = timed("project", lambda: project(low, low_sensor).range[None])
+            projected = timed("project", project, low, low_sensor)
+            image = projected.range[None]
             raw, _ = timed("model", up.predict_raw, torch.from_numpy(image))
             pred = timed("finish", up.finish, image, raw)
-            timed("merge", up.merge_points, low, pred.range[0], pred.confidence[0], None, sensor)
+            index = projected.index if up.placement_of() == "measured" else None
+            timed("merge", up.merge_points, low, pred.range[0], pred.confidence[0], None, sensor, index)
     return {k: statistics.median(v) for k, v in times.items()}
 
 

@@ -43,7 +43,7 @@ def samples(up: Upsampler, frames: int, seed: int):
     simulated = simulated_sensor(up.sensor)
     for i in tqdm(range(frames), desc=f"calibrate on {up.sensor.name}", unit="scan", disable=None):
         points = simulate_scan(simulated, seed=seed + i).points
-        _, low = low_res_input(points, up.sensor, up.factor, up.offset, drop_beams=up.factor)
+        low = low_res_input(points, up.sensor, up.factor, up.offset, drop_beams=up.factor)[1].range
         truth = project(points, up.sensor).range
         yield low, up.predict(low, keep="all").range[0], up.interpolation(low[None])[0], truth
 

@@ -32,6 +32,7 @@ from flashsr.data.layouts import find_scans, walk
 from flashsr.infer import Upsampler, check_scan, low_res_input, merge_points
 from flashsr.errors import WorkError
 from flashsr.io import ScanFileError, is_scan_file, output_name, read_scan, remove_stale_temps, write_scan
+from flashsr.projection import RangeImage
 from flashsr.parallel import lookahead, prefetch, worker_pool
 from flashsr.sensors import Sensor
 from flashsr.sources import Capture, Rotation, is_bag, is_capture, rotation_name
@@ -122,19 +123,21 @@ class BatchReport:
 
 
 def _read(src: Path, *, columns: int | None, sensor: Sensor, drop_beams: int | None, factor: int,
-          offset: int) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """One input, ready for the model: its low-res points ``(N, C)``, their ``(h, W)`` range image in metres and
-    the reader's notes (points dropped; run in a worker thread with ``workers > 0``)."""
+          offset: int) -> tuple[np.ndarray, RangeImage, list[str]]:
+    """One input, ready for the model: its low-res points ``(N, C)``, their projection (``(h, W)`` range image in
+    metres and point index, :func:`~flashsr.infer.low_res_input`) and the reader's notes (points dropped; run in a
+    worker thread with ``workers > 0``)."""
     notes: list[str] = []
     points = read_scan(src, columns=columns, notes=notes)
     check_scan(points, sensor, factor, offset, drop_beams, src)
     return *low_res_input(points, sensor, factor, offset, drop_beams), notes
 
 
-def _write(dst: Path, points: np.ndarray, range_m: np.ndarray, confidence: np.ndarray, std: np.ndarray | None, *,
-           sensor: Sensor, factor: int, offset: int, overwrite: bool) -> Path:
-    """Merge one prediction with its input points and write it atomically (run in a worker with ``workers > 0``)."""
-    return write_scan(dst, merge_points(points, range_m, confidence, std, sensor, factor, offset),
+def _write(dst: Path, points: np.ndarray, range_m: np.ndarray, confidence: np.ndarray, std: np.ndarray | None,
+           index: np.ndarray | None, *, sensor: Sensor, factor: int, offset: int, overwrite: bool) -> Path:
+    """Merge one prediction with its input points (``index``: placed at their measured azimuths,
+    :func:`~flashsr.infer.merge_points`) and write it atomically (run in a worker with ``workers > 0``)."""
+    return write_scan(dst, merge_points(points, range_m, confidence, std, sensor, factor, offset, index=index),
                       overwrite=overwrite, confidence=True)
 
 
@@ -197,22 +200,24 @@ class _Batches:
     ahead: int
     report: BatchReport
     progress: Callable[[int], None]
-    chunk: list[tuple[Path, np.ndarray, np.ndarray]] = field(default_factory=list)
+    chunk: list[tuple[Path, np.ndarray, RangeImage]] = field(default_factory=list)
     writes: deque[tuple[Path, Future]] = field(default_factory=deque)
 
-    def add(self, dst: Path, points: np.ndarray, image: np.ndarray) -> None:
-        """Queue an input, its points ``(N, C)`` and low-res range image ``(h, W)`` metres, for output ``dst``; the
-        chunk runs when full."""
+    def add(self, dst: Path, points: np.ndarray, image: RangeImage) -> None:
+        """Queue an input, its points ``(N, C)`` and their low-res projection (:func:`~flashsr.infer.low_res_input`),
+        for output ``dst``; the chunk runs when full."""
         self.chunk.append((dst, points, image))
         if len(self.chunk) == self.batch:
             self.run()
 
     def run(self) -> None:
         """Up-sample the chunk in one forward pass and submit its writes; collect the writes beyond ``ahead``."""
-        pred = self.upsampler.predict(np.stack([image for *_, image in self.chunk]), **self.predict)
-        for i, (dst, points, _) in enumerate(self.chunk):
+        pred = self.upsampler.predict(np.stack([image.range for *_, image in self.chunk]), **self.predict)
+        measured = self.upsampler.placement_of() == "measured"
+        for i, (dst, points, image) in enumerate(self.chunk):
             std = pred.std[i] if self.with_std else None
-            written = self.pool.submit(self.write, dst, points, pred.range[i], pred.confidence[i], std)
+            written = self.pool.submit(self.write, dst, points, pred.range[i], pred.confidence[i], std,
+                                       image.index if measured else None)
             self.writes.append((dst, written))
         self.chunk.clear()
         self.collect(self.ahead)

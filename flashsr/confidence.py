@@ -146,7 +146,7 @@ def ground_brackets(low_m: np.ndarray, sensor: Sensor, factor: int, offset: int 
         raise ValueError(f"expected (B, h, W) measured rows {offset}::{factor} of {sensor.name!r}, got {low.shape}")
     z, level = _heights(low, sensor, np.arange(offset, sensor.beams, factor)[:h], 0, 1)
     ground = (low > 0) & (z < level[:, None, None] + margin_m)
-    return _on_brackets(np.zeros((len(low), factor * h, low.shape[-1]), bool), ground[:, :-1] & ground[:, 1:],
+    return on_brackets(np.zeros((len(low), factor * h, low.shape[-1]), bool), ground[:, :-1] & ground[:, 1:],
                         factor, offset)
 
 
@@ -176,10 +176,10 @@ def bracket_kind(low_m: np.ndarray, factor: int, offset: int = 0) -> np.ndarray:
     gap[np.isnan(jump)] = OPEN
     out = np.full((*low.shape[:-2], factor * h, w), BEYOND, np.int8)
     out[..., offset::factor, :] = MEASURED
-    return _on_brackets(out, gap, factor, offset)
+    return on_brackets(out, gap, factor, offset)
 
 
-def _on_brackets(out: np.ndarray, between: np.ndarray, factor: int, offset: int) -> np.ndarray:
+def on_brackets(out: np.ndarray, between: np.ndarray, factor: int, offset: int) -> np.ndarray:
     """``out`` ``(..., factor*h, W)`` with ``between`` ``(..., h-1, W)`` (one value per pair of consecutive measured
     rows ``offset::factor``) written on the ``factor - 1`` predicted rows between each pair."""
     stop = offset + between.shape[-2] * factor

@@ -27,6 +27,15 @@ Decisions:
   confidence >= it, departing or not; ``"all"`` emits every prediction. Except with ``"all"``, predicted rows
   outside the input's measured rows (past the sensor's measured vertical field of view) are never emitted.
   Evaluation scores the raw prediction.
+- **Placement** (``placement``, :data:`PLACEMENTS`): where a predicted pixel's point goes. ``"grid"`` puts it on
+  its pixel's direction, the sensor's inverse projection: for the TULIP convention (SPEC 2.1, the HDL-64E and
+  Velodyne sensors) a column's bin *edge*, half a column (1.5 on a quarter of the turn) beside the measured
+  points of that column. ``"measured"`` keeps its range and elevation and puts it at the azimuth of its
+  bracket's measured points (:func:`bracket_azimuths`), where the sensor fired. A robot's odometry reads that
+  offset as a rotation of the predicted points against the measured ones: on the real KITTI frames ``"measured"``
+  cut KISS-ICP's RPE by 11 % (``benchmarks/README.md``, "Downstream"). Default (None): ``"grid"`` with
+  ``keep="all"`` (every prediction exactly as the model's image gives it, the output before the policy
+  existed), ``"measured"`` with every other policy.
 - Predicted points carry the input's extra columns (intensity, ...) as 0; with ``with_std`` one more column holds
   the MC-dropout std in metres (0 for measured points), before the confidence.
 - ``drop_beams=K`` simulates a low-res sensor from a high-res scan: only points whose high-res row
@@ -53,15 +62,15 @@ import torch
 from torch import nn
 
 from flashsr.confidence import (BEYOND, DEFAULT_TABLE, GROUND_MARGIN_M, SMOOTH, ConfidenceTable, bracket_kind,
-                                departs_from, ground_brackets, near_ground)
+                                departs_from, ground_brackets, near_ground, on_brackets)
 from flashsr.errors import UsageError, first_line
 from flashsr.io import ScanFileError
 from flashsr.models import create_model, is_learned, list_models, load_model, read_meta
 from flashsr.models.interpolate import BASELINES
 from flashsr.models.mc_dropout import mc_filter, mc_predict
 from flashsr.models.pretrained import shipped_models, weights_path
-from flashsr.projection import (check_encoding, check_sensor_fit, clip_range, from_network, point_rows, project,
-                                to_network, unproject)
+from flashsr.projection import (RangeImage, check_encoding, check_sensor_fit, clip_range, from_network,
+                                point_rows, project, to_network, unproject)
 from flashsr.sensors import DEFAULT_SENSOR, Sensor, check_factor_offset, get_sensor, sensor_from_dict
 from flashsr.sources.driver_fields import DenseCloud, dense_fields
 from flashsr.surface import edge_pixels
@@ -193,6 +202,8 @@ def model_upscale(model: nn.Module, default: int = 4) -> int:
 #: The default output policy's confidence threshold (module docstring), chosen with
 #: ``benchmarks/bench_downstream.py``.
 KEEP_CONFIDENT = 0.7
+#: Where predicted points go (module docstring, :func:`merge_points`).
+PLACEMENTS = ("grid", "measured")
 
 
 def keep_threshold(keep: "str | float") -> float | None:
@@ -256,6 +267,8 @@ class Upsampler:
         ground_brackets: whether the ``"confident"`` policy also emits the agreeing points of ground brackets
             (:func:`flashsr.confidence.ground_brackets`), whatever their confidence. Shipped models: the
             catalogue's ``ground_brackets``.
+        placement: where predicted points go, ``"grid"`` or ``"measured"`` (module docstring); None: the
+            policy's (:meth:`placement_of`).
     """
 
     def __init__(self, model: nn.Module, *, sensor: "Sensor | str | dict" = DEFAULT_SENSOR,
@@ -264,7 +277,8 @@ class Upsampler:
                  input_window: tuple[float, float] | None = None, encoding: str = "log",
                  edge_filter: float | None = None, keep: "str | float" = "confident",
                  confidence: ConfidenceTable = DEFAULT_TABLE,
-                 ground_margin_m: float | None = GROUND_MARGIN_M, ground_brackets: bool = False) -> None:
+                 ground_margin_m: float | None = GROUND_MARGIN_M, ground_brackets: bool = False,
+                 placement: str | None = None) -> None:
         self.device = torch.device(device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device {device!r} requested but CUDA is not available")
@@ -275,6 +289,7 @@ class Upsampler:
         self.valid_range, self.input_window = valid_range, input_window
         self.keep, self.confidence, self.ground_margin_m = keep, confidence, ground_margin_m
         self.ground_brackets = bool(ground_brackets)
+        self.placement = placement
         self.encoding = check_encoding(encoding)
         self.edge_filter = edge_filter
         self._compiled: nn.Module | None = None
@@ -290,6 +305,24 @@ class Upsampler:
     def keep(self, value: "str | float") -> None:
         keep_threshold(value)
         self._keep = value
+
+    @property
+    def placement(self) -> str | None:
+        """Where predicted points go: ``"grid"``, ``"measured"`` or None (the policy's: :meth:`placement_of`)."""
+        return self._placement
+
+    @placement.setter
+    def placement(self, value: str | None) -> None:
+        if value is not None and value not in PLACEMENTS:
+            raise ValueError(f"placement must be one of {', '.join(PLACEMENTS)} or None, got {value!r}")
+        self._placement = value
+
+    def placement_of(self, keep: "str | float | None" = None) -> str:
+        """The placement of predicted points under output policy ``keep`` (default: the Upsampler's): the set
+        :attr:`placement`, else ``"grid"`` for ``"all"`` and ``"measured"`` for every other policy."""
+        if self.placement is not None:
+            return self.placement
+        return "grid" if (self.keep if keep is None else keep) == "all" else "measured"
 
     @property
     def ground_margin_m(self) -> float | None:
@@ -578,14 +611,16 @@ class Upsampler:
         for i, (p, r) in enumerate(zip(frames, rows)):
             check_scan(np.asarray(p), sensor, self.factor, self.offset, drop_beams, f"frame {i}", r)
         inputs = [low_res_input(p, sensor, self.factor, self.offset, drop_beams, r) for p, r in zip(frames, rows)]
+        measured = self.placement_of(keep) == "measured"
         out: list[np.ndarray] = []
         for start in range(0, len(inputs), batch):
             chunk = inputs[start:start + batch]
-            pred = self.predict(np.stack([image for _, image in chunk]), mc_samples=mc_samples,
+            pred = self.predict(np.stack([image.range for _, image in chunk]), mc_samples=mc_samples,
                                 max_rel_std=max_rel_std, keep=keep, sensor=sensor)
-            for i, (points, _) in enumerate(chunk):
+            for i, (points, image) in enumerate(chunk):
                 std = pred.std[i] if with_std else None
-                out.append(self.merge_points(points, pred.range[i], pred.confidence[i], std, sensor))
+                out.append(self.merge_points(points, pred.range[i], pred.confidence[i], std, sensor,
+                                             image.index if measured else None))
         return out
 
     def checked_sensor(self, sensor: "Sensor | str | dict | None", *, drop_beams: int | None = None,
@@ -607,9 +642,9 @@ class Upsampler:
         return self.upsample_batch([points], rows=None if rows is None else [rows], **kwargs)[0]
 
     def merge_points(self, points: np.ndarray, range_m: np.ndarray, confidence: np.ndarray,
-                     std: np.ndarray | None, sensor: Sensor) -> np.ndarray:
+                     std: np.ndarray | None, sensor: Sensor, index: np.ndarray | None = None) -> np.ndarray:
         """:func:`merge_points` with this model's factor and offset."""
-        return merge_points(points, range_m, confidence, std, sensor, self.factor, self.offset)
+        return merge_points(points, range_m, confidence, std, sensor, self.factor, self.offset, index=index)
 
 
 def on_rows(model_out: torch.Tensor, offset: int) -> torch.Tensor:
@@ -656,10 +691,11 @@ def keep_rows(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0,
 
 
 def low_res_input(points: np.ndarray, sensor: Sensor, factor: int, offset: int = 0,
-                  drop_beams: int | None = None, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  drop_beams: int | None = None, rows: np.ndarray | None = None) -> tuple[np.ndarray, RangeImage]:
     """The model's input from one scan: its low-res points ``(N, C)`` (with ``drop_beams``, the rows
-    ``offset::factor`` of a high-res scan, :func:`keep_rows`) and their ``(h, W)`` range image in metres on
-    ``sensor.low_res(factor, offset)``.
+    ``offset::factor`` of a high-res scan, :func:`keep_rows`) and their projection on
+    ``sensor.low_res(factor, offset)``: the ``(h, W)`` range image in metres and the index of the point on each
+    pixel (:class:`~flashsr.projection.RangeImage`; ``merge_points`` places predicted points by it).
 
     ``rows``: ``(N,)`` int row of each point on the scan's own sensor (with ``drop_beams`` the high-res
     ``sensor``, else ``sensor.low_res(factor, offset)``), where the scan gives them (its rings); then they choose
@@ -675,19 +711,30 @@ def low_res_input(points: np.ndarray, sensor: Sensor, factor: int, offset: int =
         rows = np.where(rows < sensor.beams // factor, rows, -1)
     elif drop_beams:
         points = keep_rows(points, sensor, factor, offset)
-    return points, project(points, sensor.low_res(factor, offset), rows=rows).range
+    return points, project(points, sensor.low_res(factor, offset), rows=rows)
 
 
 def merge_points(points: np.ndarray, range_m: np.ndarray, confidence: np.ndarray, std: np.ndarray | None,
-                 sensor: Sensor, factor: int, offset: int = 0) -> np.ndarray:
+                 sensor: Sensor, factor: int, offset: int = 0, *, index: np.ndarray | None = None) -> np.ndarray:
     """The low-res input ``points (N, C)`` bit-exactly, followed by the points of the predicted rows (all but
     ``offset::factor``) of ``range_m (H, W)`` metres on ``sensor``, with zeros in the extra columns, the MC
     ``std (H, W)`` metres appended when given, and ``confidence (H, W)`` as the last column (1 for the input
-    points): ``(N + P, C [+1] + 1)`` float32."""
+    points): ``(N + P, C [+1] + 1)`` float32.
+
+    Predicted points lie on their pixel's direction (placement ``"grid"``, :func:`~flashsr.projection.unproject`)
+    or, with ``index`` (``(h, W)``: the point of ``points`` on each pixel of the low-res image, -1 empty, as
+    :func:`low_res_input` gives it), at the same range and elevation but the azimuth of their bracket's measured
+    points (placement ``"measured"``, :func:`bracket_azimuths`; the pixel's direction where it has none)."""
     predicted = range_m.copy()
     predicted[offset::factor] = 0.0
     new = unproject(predicted, sensor)
     kept = predicted > 0
+    if index is not None:
+        azimuth = bracket_azimuths(points, index, factor, offset)[kept]
+        placed = ~np.isnan(azimuth)
+        horizontal = np.hypot(new[placed, 0], new[placed, 1], dtype=np.float64)
+        new[placed, 0] = horizontal * np.cos(azimuth[placed])
+        new[placed, 1] = horizontal * np.sin(azimuth[placed])
     n, c = points.shape
     out = np.zeros((n + len(new), c + (std is not None) + 1), np.float32)
     out[:n, :c] = points
@@ -697,3 +744,20 @@ def merge_points(points: np.ndarray, range_m: np.ndarray, confidence: np.ndarray
     out[:n, -1] = 1.0
     out[n:, -1] = confidence[kept]
     return out
+
+
+def bracket_azimuths(points: np.ndarray, index: np.ndarray, factor: int, offset: int = 0) -> np.ndarray:
+    """``(factor*h, W)`` float64 radians (``atan2(y, x)``): for each predicted pixel between two measured rows,
+    the mean direction of the azimuths of its bracket's measured points, the points ``(N, >=2)`` at ``index``
+    ``(h, W)`` (-1 empty) in its column on the two rows (the one where the other is empty); NaN where both are
+    empty, on the measured rows and on rows outside them."""
+    index = np.asarray(index)
+    h, w = index.shape
+    hit = index >= 0
+    if not hit.any():  # also an empty scan, which has no point 0 to stand in for the empty pixels
+        return np.full((factor * h, w), np.nan)
+    xy = np.asarray(points)[np.where(hit, index, 0), :2].astype(np.float64)
+    azimuth = np.arctan2(xy[..., 1], xy[..., 0])
+    sin, cos = np.where(hit, np.sin(azimuth), 0.0), np.where(hit, np.cos(azimuth), 0.0)
+    pair = np.where(hit[:-1] | hit[1:], np.arctan2(sin[:-1] + sin[1:], cos[:-1] + cos[1:]), np.nan)
+    return on_brackets(np.full((factor * h, w), np.nan), pair, factor, offset)

@@ -18,6 +18,11 @@ import torch
 from flashsr.data import real_data_root
 
 
+# The commands' --amp auto times bf16 against float32 where the CPU does bf16 natively (AMX, AVX-512 bf16) and says
+# so; the tests run float32 everywhere, so that their outputs and messages do not depend on the session's CPU
+# (subprocesses inherit it). tests/test_precision.py tests the auto mode itself.
+os.environ["FLASHSR_AMP"] = "off"
+
 pytest_plugins = ("pytester",)  # tests/test_ci_skips.py runs pytest on small test files with this conftest
 
 

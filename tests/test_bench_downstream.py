@@ -57,11 +57,13 @@ def test_the_policies_clouds_are_what_upsample_gives(tmp_path):
     _, scans, _ = bench.load_drive("sim:4:2", "hdl64e-kitti", tmp_path)
     up = Upsampler.load("tulip_tiny")
     keeps = ["all", "confident", "0.5"]
-    clouds = bench.policy_clouds(up, scans, keeps)
-    for keep in keeps:
-        for scan, cloud in zip(scans, clouds[keep]):
-            assert np.array_equal(cloud, up.upsample(scan, drop_beams=4, keep=keep))
-    assert len(clouds["confident"][0]) < len(clouds["all"][0])
+    for placement in (None, "grid", "measured"):
+        up.placement = placement
+        clouds = bench.policy_clouds(up, scans, keeps)
+        for keep in keeps:
+            for scan, cloud in zip(scans, clouds[keep]):
+                assert np.array_equal(cloud, up.upsample(scan, drop_beams=4, keep=keep))
+        assert len(clouds["confident"][0]) < len(clouds["all"][0])
 
 
 def test_a_capture_whose_poses_file_is_short_is_refused(tmp_path, real_data):
@@ -86,3 +88,18 @@ def test_the_ground_brackets_option_gives_one_confident_variant_each(tmp_path):
               if r.startswith("| `")}
     on, off = "`tulip_tiny` keep=confident (0.7)", "`tulip_tiny` keep=confident (0.7, ground brackets off)"
     assert points[on] > points[off]
+
+
+def test_the_placement_option_gives_one_variant_each(tmp_path):
+    pytest.importorskip("kiss_icp", reason="kiss-icp (the downstream extra) is not installed")
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_downstream.py"), "--drives", "sim:1:3",
+                          "--models", "bilinear_skip", "--keep", "all", "confident", "--placement", "grid",
+                          "measured", "--orders", "1"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    rows = {r.split("|")[1].strip(): r.split("|")[2:5] for r in out.stdout.splitlines() if r.startswith("| `")}
+    assert list(rows) == ["`bilinear_skip` keep=all (grid placement)",
+                          "`bilinear_skip` keep=confident (0.7, grid placement)",
+                          "`bilinear_skip` keep=all (measured placement)",
+                          "`bilinear_skip` keep=confident (0.7, measured placement)"]
+    points = {label: cells[0] for label, cells in rows.items()}
+    assert points["`bilinear_skip` keep=all (grid placement)"] == points["`bilinear_skip` keep=all (measured placement)"]

@@ -26,7 +26,7 @@ def test_evaluate_and_upsample_see_the_same_points_for_a_rotation(capture):
     np.testing.assert_array_equal(truth, project(rot.points, sensor, rows=rot.rows).range)
     up = Upsampler.from_name("bilinear_skip")
     _, model_input = low_res_input(rot.points, sensor, up.factor, up.offset, drop_beams=4, rows=rot.rows)
-    np.testing.assert_array_equal(downsample(truth, 4), model_input)
+    np.testing.assert_array_equal(downsample(truth, 4), model_input.range)
     assert name.endswith("_r000000")
 
 

@@ -63,6 +63,7 @@ def test_probe_is_the_models_input_size(upsampler):
 def test_cli_amp_modes(monkeypatch, tmp_path, kitti_scan, capsys):
     from flashsr.cli import main
 
+    monkeypatch.delenv("FLASHSR_AMP")  # conftest pins float32; here the default must be auto
     seen = []
     monkeypatch.setattr(precision, "choose_amp", lambda up, **kw: seen.append("auto") or precision.Precision(
         False, "float32: measured", measured=True))
@@ -72,3 +73,9 @@ def test_cli_amp_modes(monkeypatch, tmp_path, kitti_scan, capsys):
         assert main(base + ["-o", str(tmp_path / f"out{len(flags)}")] + flags) == 0
     assert seen == ["auto"] and "precision: float32: measured" in capsys.readouterr().err
     assert main(base + ["-o", str(tmp_path / "o"), "--amp", "maybe"]) == 2
+    monkeypatch.setenv("FLASHSR_AMP", "auto")
+    assert main(base + ["-o", str(tmp_path / "env")]) == 0 and seen == ["auto", "auto"]
+    monkeypatch.setenv("FLASHSR_AMP", "maybe")
+    capsys.readouterr()
+    assert main(base + ["-o", str(tmp_path / "bad")]) == 2
+    assert capsys.readouterr().err.startswith("error: FLASHSR_AMP=maybe: expected one of auto, on, off")

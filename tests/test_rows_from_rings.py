@@ -56,7 +56,7 @@ def test_drop_beams_keeps_the_lasers_of_rows_0_mod_4_by_ring(bag_cloud):
     np.testing.assert_array_equal(measured, bag_cloud.points[bag_cloud.ring % 4 == 0])
     points, image = low_res_input(bag_cloud.points, sensor, 4, 0, drop_beams=4, rows=rows)
     want = project(points, sensor.low_res(4), rows=bag_cloud.ring[bag_cloud.ring % 4 == 0] // 4).range
-    np.testing.assert_array_equal(image, want)
+    np.testing.assert_array_equal(image.range, want)
 
 
 def test_a_pointcloud2_ring_field_gives_rows_in_either_order(bag_cloud):

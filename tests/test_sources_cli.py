@@ -21,14 +21,16 @@ CAPTURES = [  # (capture in pcap/, its decoded first rotation, extra options)
 ]
 
 
-def assert_on_rays_of_predicted_rows(points: np.ndarray, sensor, factor: int = 4) -> None:
+def assert_on_rays_of_predicted_rows(points: np.ndarray, sensor, factor: int = 4, grid: bool = True) -> None:
     """Every point ``(N, >=3)`` lies on the ray of a pixel of ``sensor`` in a predicted row (not ``0::factor``):
-    its azimuth on the column grid and its elevation, seen from its row's emitter, that row's (to 1e-4 degrees;
-    float32 coordinates give 3e-6), from the sensor's own angles rather than flashsr's projection."""
+    its elevation, seen from its row's emitter, that row's, and its azimuth on the column grid (to 1e-4 degrees;
+    float32 coordinates give 3e-6), from the sensor's own angles rather than flashsr's projection. With
+    ``grid=False`` (placed at the measured azimuths, ``tests/test_placement.py``) the points are off the grid."""
     x, y, z = points[:, :3].astype(np.float64).T
     step = 360.0 / sensor.width
     u = (np.degrees(np.arctan2(y, x)) - np.degrees(column_azimuths(sensor)[0])) / step
-    assert (np.abs(u - np.round(u)) * step).max() < 1e-4
+    off_grid = np.abs(u - np.round(u)) * step
+    assert off_grid.max() < 1e-4 if grid else np.median(off_grid) > 1e-3
     elev, heights, dist = sensor.row_elevations_deg(), sensor.row_heights_m(), np.hypot(x, y)
     for chunk in np.array_split(np.arange(len(x)), max(1, len(x) * sensor.beams // 2**22)):  # 32 MB at a time
         miss = np.abs(np.degrees(np.arctan2(z[chunk, None] - heights, dist[chunk, None])) - elev)
@@ -132,4 +134,4 @@ def test_a_packet_bag_is_upsampled_onto_its_sensor_made_denser(real_data, tmp_pa
         assert (dense[: len(sparse.points), 4] == 1).all()
         target = target_sensor(up, sparse.sensor)
         np.testing.assert_array_equal(dense, up.upsample(sparse.points, sensor=target))
-        assert_on_rays_of_predicted_rows(dense[len(sparse.points):], target)
+        assert_on_rays_of_predicted_rows(dense[len(sparse.points):], target, grid=False)  # the default placement

@@ -47,9 +47,10 @@ def load_upsampler(spec: str, **kwargs) -> "Upsampler":
 
 
 def add_output_policy(p: argparse.ArgumentParser) -> None:
-    """``--keep`` and ``--range``: the output policy of :class:`flashsr.infer.Upsampler` (upsample, stream)."""
+    """``--keep``, ``--ground-margin``, ``--ground-brackets``, ``--placement`` and ``--range``: the output policy
+    of :class:`flashsr.infer.Upsampler` (upsample, stream)."""
     from flashsr.confidence import GROUND_MARGIN_M
-    from flashsr.infer import KEEP_CONFIDENT
+    from flashsr.infer import KEEP_CONFIDENT, PLACEMENTS
 
     p.add_argument("--keep", default="confident", metavar="POLICY",
                    help="predicted points emitted: 'confident' (default: confidence >= "
@@ -66,14 +67,18 @@ def add_output_policy(p: argparse.ArgumentParser) -> None:
                         f"(both less than {GROUND_MARGIN_M} m above the ground level) that agree with the "
                         "interpolation, whatever their confidence (default: the model's, on for tulip_tiny and "
                         "tulip_tiny_os1-128)")
+    p.add_argument("--placement", default=None, choices=PLACEMENTS,
+                   help="where predicted points go: 'measured' (at the azimuth of the measured points above and "
+                        "below them, where the sensor fired; default for every policy but 'all') or 'grid' (on "
+                        "their pixel's direction, the image's inverse projection; default with --keep all)")
     p.add_argument("--range", nargs=2, type=float, default=None, metavar=("MIN", "MAX"),
                    help="emit predicted points from MIN to MAX metres (default: the model's training window, "
                         "2-80 m for the shipped models, else the sensor's own range, e.g. an Ouster's)")
 
 
 def apply_output_policy(upsampler: "Upsampler", args: argparse.Namespace) -> None:
-    """Set ``--keep``, ``--ground-margin``, ``--ground-brackets`` and ``--range`` on ``upsampler`` (whose setters
-    check them); a value that does not fit is a :class:`UsageError`."""
+    """Set ``--keep``, ``--ground-margin``, ``--ground-brackets``, ``--placement`` and ``--range`` on
+    ``upsampler`` (whose setters check them); a value that does not fit is a :class:`UsageError`."""
     try:
         upsampler.keep = args.keep
     except ValueError as e:
@@ -85,6 +90,7 @@ def apply_output_policy(upsampler: "Upsampler", args: argparse.Namespace) -> Non
             raise UsageError(f"--ground-margin {args.ground_margin}: {first_line(e)}") from None
     if args.ground_brackets is not None:
         upsampler.ground_brackets = args.ground_brackets == "on"
+    upsampler.placement = args.placement
     if args.range is not None:
         try:
             upsampler.valid_range = args.range
@@ -117,17 +123,23 @@ def model_threads(args: argparse.Namespace, default: int | None = None) -> Itera
         torch.set_num_threads(before)
 
 
+AMP_MODES = ("auto", "on", "off")
+
+
 def add_amp(p: argparse.ArgumentParser) -> None:
-    """``--amp [auto|on|off]``: autocast the model (:mod:`flashsr.precision`)."""
-    p.add_argument("--amp", nargs="?", const="on", default="auto", choices=["auto", "on", "off"],
-                   help="autocast (bfloat16 on CPU, float16 on CUDA): auto (default) measures at load time and "
-                        "uses it only where the hardware does it natively, it is faster for this model and it "
-                        "predicts within 1 cm of float32; --amp alone: on")
+    """``--amp [auto|on|off]``: autocast the model (:mod:`flashsr.precision`); the default comes from the
+    ``FLASHSR_AMP`` environment variable where it is set (checked by :func:`apply_amp`), else ``auto``."""
+    p.add_argument("--amp", nargs="?", const="on", default=os.environ.get("FLASHSR_AMP") or "auto", choices=AMP_MODES,
+                   help="autocast (bfloat16 on CPU, float16 on CUDA): auto (default; FLASHSR_AMP=auto|on|off sets "
+                        "another) measures at load time and uses it only where the hardware does it natively, it "
+                        "is faster for this model and it predicts within 1 cm of float32; --amp alone: on")
 
 
 def apply_amp(upsampler: "Upsampler", args: argparse.Namespace) -> str | None:
     """Set ``upsampler.amp`` from ``--amp``; with ``auto`` returns the measured decision's reason when it timed
     anything (None where reduced precision is emulated, so nothing was measured)."""
+    if args.amp not in AMP_MODES:  # a default from FLASHSR_AMP, which argparse does not check
+        raise UsageError(f"FLASHSR_AMP={args.amp}: expected one of {', '.join(AMP_MODES)}")
     if args.amp != "auto":
         upsampler.amp = args.amp == "on"
         return None
