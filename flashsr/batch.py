@@ -32,8 +32,8 @@ from flashsr.data.layouts import find_scans, walk
 from flashsr.infer import Upsampler, check_scan, low_res_input, merge_points
 from flashsr.errors import WorkError
 from flashsr.io import ScanFileError, is_scan_file, output_name, read_scan, remove_stale_temps, write_scan
-from flashsr.projection import RangeImage
 from flashsr.parallel import lookahead, prefetch, worker_pool
+from flashsr.projection import RangeImage
 from flashsr.sensors import Sensor
 from flashsr.sources import Capture, Rotation, is_bag, is_capture, rotation_name
 
