@@ -100,8 +100,8 @@ def policy_clouds(up: Upsampler, scans: list[np.ndarray], keeps: list[str]) -> d
         raw, _ = up.predict_raw(torch.from_numpy(low.range[None]))
         for keep in keeps:
             pred = up.finish(low.range[None], raw, keep=keep)
-            index = low.index if up.placement_of(keep) == "measured" else None
-            out[keep].append(up.merge_points(points, pred.range[0], pred.confidence[0], None, up.sensor, index))
+            out[keep].append(up.merge_points(points, pred.range[0], pred.confidence[0], None, up.sensor, low.index,
+                                             keep))
     return out
 
 

@@ -51,8 +51,7 @@ def stage_times(up: Upsampler, files: list, rounds: int) -> dict[str, float]:
             image = projected.range[None]
             raw, _ = timed("model", up.predict_raw, torch.from_numpy(image))
             pred = timed("finish", up.finish, image, raw)
-            index = projected.index if up.placement_of() == "measured" else None
-            timed("merge", up.merge_points, low, pred.range[0], pred.confidence[0], None, sensor, index)
+            timed("merge", up.merge_points, low, pred.range[0], pred.confidence[0], None, sensor, projected.index)
     return {k: statistics.median(v) for k, v in times.items()}
 
 

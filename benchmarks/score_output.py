@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from flashsr.data import real_data_root
-from flashsr.infer import PLACEMENTS, Upsampler, keep_rows
+from flashsr.infer import PLACEMENTS, Upsampler, keep_rows, low_res_input
 from flashsr.io import read_scan
 from flashsr.metrics import chamfer_distance, evaluate_frame, voxel_scores
 from flashsr.projection import project
@@ -41,27 +41,29 @@ def main() -> None:
     print(f"# {platform.machine()}; real KITTI, 7 scans; MAE m / CD m² / IoU / F1")
     print("| model | output | protocol | points / frame | MAE | CD | IoU | F1 |\n|---|---|---|---|---|---|---|---|")
     scans = [read_scan(f) for f in sorted((real_data_root() / "kitti-hdl64").glob("*.bin"))]
-    inputs = [cloud_scores(keep_rows(points, Upsampler.load(args.models[0]).sensor, 4), points) for points in scans]
-    print_row("input (rows 0::4)", "points", "cloud", inputs)
+    first = Upsampler.load(args.models[0]).sensor
+    print_row("input (rows 0::4)", "points", "cloud", [cloud_scores(keep_rows(s, first, 4), s) for s in scans])
     for name in args.models:
         up = Upsampler.load(name)
         sensor = up.sensor
+        placements = {keep: list(dict.fromkeys(up.placement_of(keep) if p == "policy" else p for p in args.placement))
+                      for keep in args.keep}
         rows: dict[tuple[str, str], list[dict]] = {}
         for points in scans:
             gt = project(points, sensor).range
-            low = project(keep_rows(points, sensor, 4), sensor.low_res(4)).range
-            raw, _ = up.predict_raw(torch.from_numpy(low[None]))
-            outputs = {"raw": raw[0].numpy()} | {f"keep={keep}": up.finish(low[None], raw, keep=keep).range[0]
-                                                 for keep in args.keep}
+            low_points, low = low_res_input(points, sensor, 4, drop_beams=4)
+            raw, _ = up.predict_raw(torch.from_numpy(low.range[None]))
+            finished = {keep: up.finish(low.range[None], raw, keep=keep) for keep in args.keep}
+            outputs = {"raw": raw[0].numpy()} | {f"keep={keep}": pred.range[0] for keep, pred in finished.items()}
             for output, image in outputs.items():
                 for protocol in ("tulip", "valid"):
                     rows.setdefault((output, protocol), []).append(
                         {**evaluate_frame(image, gt, sensor, protocol, 4), "n": int((image > 0).sum())})
-            for keep in args.keep:
-                up.placement = None
-                for where in dict.fromkeys(up.placement_of(keep) if p == "policy" else p for p in args.placement):
+            for keep, pred in finished.items():
+                for where in placements[keep]:
                     up.placement = where
-                    cloud = up.upsample(points, drop_beams=4, keep=keep)
+                    cloud = up.merge_points(low_points, pred.range[0], pred.confidence[0], None, sensor, low.index,
+                                            keep)
                     rows.setdefault((f"keep={keep}, {where} placement", "cloud"), []).append(
                         cloud_scores(cloud, points))
             up.placement = None

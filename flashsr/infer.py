@@ -611,7 +611,6 @@ class Upsampler:
         for i, (p, r) in enumerate(zip(frames, rows)):
             check_scan(np.asarray(p), sensor, self.factor, self.offset, drop_beams, f"frame {i}", r)
         inputs = [low_res_input(p, sensor, self.factor, self.offset, drop_beams, r) for p, r in zip(frames, rows)]
-        measured = self.placement_of(keep) == "measured"
         out: list[np.ndarray] = []
         for start in range(0, len(inputs), batch):
             chunk = inputs[start:start + batch]
@@ -619,8 +618,8 @@ class Upsampler:
                                 max_rel_std=max_rel_std, keep=keep, sensor=sensor)
             for i, (points, image) in enumerate(chunk):
                 std = pred.std[i] if with_std else None
-                out.append(self.merge_points(points, pred.range[i], pred.confidence[i], std, sensor,
-                                             image.index if measured else None))
+                out.append(self.merge_points(points, pred.range[i], pred.confidence[i], std, sensor, image.index,
+                                             keep))
         return out
 
     def checked_sensor(self, sensor: "Sensor | str | dict | None", *, drop_beams: int | None = None,
@@ -642,9 +641,14 @@ class Upsampler:
         return self.upsample_batch([points], rows=None if rows is None else [rows], **kwargs)[0]
 
     def merge_points(self, points: np.ndarray, range_m: np.ndarray, confidence: np.ndarray,
-                     std: np.ndarray | None, sensor: Sensor, index: np.ndarray | None = None) -> np.ndarray:
-        """:func:`merge_points` with this model's factor and offset."""
-        return merge_points(points, range_m, confidence, std, sensor, self.factor, self.offset, index=index)
+                     std: np.ndarray | None, sensor: Sensor, index: np.ndarray | None = None,
+                     keep: "str | float | None" = None) -> np.ndarray:
+        """:func:`merge_points` with this model's factor and offset; ``index`` (the low-res projection's, from
+        :func:`low_res_input`) places the predicted points where the placement of policy ``keep`` (default: the
+        Upsampler's, :meth:`placement_of`) is ``"measured"``."""
+        measured = index is not None and self.placement_of(keep) == "measured"
+        return merge_points(points, range_m, confidence, std, sensor, self.factor, self.offset,
+                            index=index if measured else None)
 
 
 def on_rows(model_out: torch.Tensor, offset: int) -> torch.Tensor:

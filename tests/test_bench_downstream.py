@@ -18,13 +18,22 @@ def _bench():
     return bench_downstream
 
 
-def test_the_downstream_benchmark_scores_simulated_drives_and_says_what_passes(tmp_path):
+def _run(tmp_path, *args: str) -> str:
+    """The benchmark's stdout for ``args`` (one point order), run in ``tmp_path``; it must exit 0."""
     pytest.importorskip("kiss_icp", reason="kiss-icp (the downstream extra) is not installed")
-    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_downstream.py"), "--drives", "sim:1:3",
-                          "sim:2:3", "--models", "bilinear_skip", "--keep", "all", "--orders", "1"],
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_downstream.py"), *args, "--orders", "1"],
                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
-    text = out.stdout
+    return out.stdout
+
+
+def _model_rows(text: str) -> dict[str, list[str]]:
+    """The cells after the label of every model row of a benchmark table, by label."""
+    return {r.split("|")[1].strip(): r.split("|")[2:5] for r in text.splitlines() if r.startswith("| `")}
+
+
+def test_the_downstream_benchmark_scores_simulated_drives_and_says_what_passes(tmp_path):
+    text = _run(tmp_path, "--drives", "sim:1:3", "sim:2:3", "--models", "bilinear_skip", "--keep", "all")
     assert "## sim:1:3: 3 frames, reference: poses file" in text and "## sim:2:3: 3 frames" in text
     first = text.split("## sim:2:3")[0]
     rows = [line for line in first.splitlines() if line.startswith("| ")]
@@ -34,8 +43,7 @@ def test_the_downstream_benchmark_scores_simulated_drives_and_says_what_passes(t
     assert verdict.startswith("- `bilinear_skip` keep=all ") and ("passes" in verdict or "fails" in verdict)
     pooled = text.split("## Mean over all 2 drives")[1].split("## Mean over")[0]
     cells = {r.split("|")[1].strip(): r.split("|")[2:5] for r in pooled.splitlines() if r.startswith("| ")}
-    per_drive = [{r.split("|")[1].strip(): r.split("|")[2:5] for r in part.splitlines() if r.startswith("| `")}
-                 for part in text.split("## Mean over")[0].split("## sim:")[1:]]
+    per_drive = [_model_rows(part) for part in text.split("## Mean over")[0].split("## sim:")[1:]]
     ates = [float(d["`bilinear_skip` keep=all"][1].split("±")[0]) for d in per_drive]
     assert float(cells["`bilinear_skip` keep=all"][1]) == pytest.approx(sum(ates) / 2, abs=1e-4)
 
@@ -76,27 +84,18 @@ def test_a_capture_whose_poses_file_is_short_is_refused(tmp_path, real_data):
 
 
 def test_the_ground_brackets_option_gives_one_confident_variant_each(tmp_path):
-    pytest.importorskip("kiss_icp", reason="kiss-icp (the downstream extra) is not installed")
-    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_downstream.py"), "--drives", "sim:1:3",
-                          "--models", "tulip_tiny", "--keep", "all", "confident", "--ground-brackets", "model",
-                          "off", "--orders", "1"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
-    assert out.returncode == 0, out.stderr
-    labels = [r.split("|")[1].strip() for r in out.stdout.splitlines() if r.startswith("| `")]
-    assert labels == ["`tulip_tiny` keep=all", "`tulip_tiny` keep=confident (0.7)",
-                      "`tulip_tiny` keep=confident (0.7, ground brackets off)"]
-    points = {r.split("|")[1].strip(): float(r.split("|")[2].replace(",", "")) for r in out.stdout.splitlines()
-              if r.startswith("| `")}
+    rows = _model_rows(_run(tmp_path, "--drives", "sim:1:3", "--models", "tulip_tiny", "--keep", "all",
+                            "confident", "--ground-brackets", "model", "off"))
+    assert list(rows) == ["`tulip_tiny` keep=all", "`tulip_tiny` keep=confident (0.7)",
+                          "`tulip_tiny` keep=confident (0.7, ground brackets off)"]
+    points = {label: float(cells[0].replace(",", "")) for label, cells in rows.items()}
     on, off = "`tulip_tiny` keep=confident (0.7)", "`tulip_tiny` keep=confident (0.7, ground brackets off)"
     assert points[on] > points[off]
 
 
 def test_the_placement_option_gives_one_variant_each(tmp_path):
-    pytest.importorskip("kiss_icp", reason="kiss-icp (the downstream extra) is not installed")
-    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_downstream.py"), "--drives", "sim:1:3",
-                          "--models", "bilinear_skip", "--keep", "all", "confident", "--placement", "grid",
-                          "measured", "--orders", "1"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
-    assert out.returncode == 0, out.stderr
-    rows = {r.split("|")[1].strip(): r.split("|")[2:5] for r in out.stdout.splitlines() if r.startswith("| `")}
+    rows = _model_rows(_run(tmp_path, "--drives", "sim:1:3", "--models", "bilinear_skip", "--keep", "all",
+                            "confident", "--placement", "grid", "measured"))
     assert list(rows) == ["`bilinear_skip` keep=all (grid placement)",
                           "`bilinear_skip` keep=confident (0.7, grid placement)",
                           "`bilinear_skip` keep=all (measured placement)",
