@@ -12,8 +12,11 @@ and each policy with its own placement of predicted points or, with ``--placemen
 KISS-ICP keeps the first point of each voxel, so the order of the points alone moves RPE by about 10 %. Each
 variant is therefore run ``--orders`` times, the measured points and the predicted points each shuffled with
 a seeded permutation (measured points stay first, as flashsr writes them), and the mean and std over the runs
-are reported. A second client, where ``--map`` is given, builds the map of each variant's clouds with the
-reference poses (0.2 m voxels) and reports its Chamfer distance (m²) to the high-res scans' map.
+are reported. Over several drives, the pooled table adds each variant's paired difference from the input
+(mean ± standard error over the drives): the drives differ far more than the orders of one drive do, so that
+error says whether a pooled verdict is more than a tie. A second client, where ``--map`` is given, builds the
+map of each variant's clouds with the reference poses (0.2 m voxels) and reports its Chamfer distance (m²) to
+the high-res scans' map.
 
 Drives:
 - ``sim:SEED[:FRAMES]``: a simulated drive of the model's sensor (``flashsr simulate``, KITTI-format poses);
@@ -211,12 +214,24 @@ def print_pooled(drives: list[dict[str, dict]]) -> None:
                                                                  judging)):
         if not group:
             continue
-        print(f"\n## Mean over {title}\n| input | points / frame | ATE RMSE m | RPE m / frame |\n|---|---|---|---|")
+        print(f"\n## Mean over {title}\n| input | points / frame | ATE RMSE m | RPE m / frame | "
+              f"ATE - input | RPE - input |\n|---|---|---|---|---|---|")
         pooled = {label: {k: float(np.mean([d[label][k] for d in group])) for k in ("points", "ate", "rpe")}
                   for label in group[0]}
         for label, r in pooled.items():
-            print(f"| {label} | {r['points']:,.0f} | {r['ate']:.4f} | {r['rpe']:.4f} |")
+            print(f"| {label} | {r['points']:,.0f} | {r['ate']:.4f} | {r['rpe']:.4f} | "
+                  f"{_paired(group, label, 'ate')} | {_paired(group, label, 'rpe')} |")
         _print_verdicts(pooled)
+
+
+def _paired(drives: list[dict[str, dict]], label: str, key: str) -> str:
+    """Mean ± standard error over ``drives`` of the variant's ``key`` minus the input's on the same drive: how far
+    the pooled verdict is from a tie ("-" for the input itself; no error from one drive)."""
+    if label == LOW:
+        return "-"
+    diff = np.array([d[label][key] - d[LOW][key] for d in drives])
+    se = f" ± {np.std(diff, ddof=1) / np.sqrt(len(diff)):.4f}" if len(diff) > 1 else ""
+    return f"{diff.mean():+.4f}{se}"
 
 
 def _judges(rows: dict[str, dict]) -> bool:

@@ -46,6 +46,11 @@ def test_the_downstream_benchmark_scores_simulated_drives_and_says_what_passes(t
     per_drive = [_model_rows(part) for part in text.split("## Mean over")[0].split("## sim:")[1:]]
     ates = [float(d["`bilinear_skip` keep=all"][1].split("±")[0]) for d in per_drive]
     assert float(cells["`bilinear_skip` keep=all"][1]) == pytest.approx(sum(ates) / 2, abs=1e-4)
+    low_ates = [float(part.split("| low-res input (rows 0::4) |")[1].split("|")[1].split("±")[0])
+                for part in text.split("## Mean over")[0].split("## sim:")[1:]]
+    diff, se = pooled.split("| `bilinear_skip` keep=all |")[1].split("|")[3].split("±")
+    assert float(diff) == pytest.approx((sum(ates) - sum(low_ates)) / 2, abs=2e-4) and float(se) >= 0
+    assert "| low-res input (rows 0::4) |" in pooled and pooled.count("| - | - |") == 1
 
 
 def test_a_folder_drive_takes_the_frames_window(tmp_path):
