@@ -218,20 +218,24 @@ def print_pooled(drives: list[dict[str, dict]]) -> None:
               f"ATE - input | RPE - input |\n|---|---|---|---|---|---|")
         pooled = {label: {k: float(np.mean([d[label][k] for d in group])) for k in ("points", "ate", "rpe")}
                   for label in group[0]}
+        paired = {label: {k: _paired(group, label, k) for k in ("ate", "rpe")} for label in pooled if label != LOW}
         for label, r in pooled.items():
-            print(f"| {label} | {r['points']:,.0f} | {r['ate']:.4f} | {r['rpe']:.4f} | "
-                  f"{_paired(group, label, 'ate')} | {_paired(group, label, 'rpe')} |")
-        _print_verdicts(pooled)
+            cells = [_format_paired(*paired[label][k]) if label in paired else "-" for k in ("ate", "rpe")]
+            print(f"| {label} | {r['points']:,.0f} | {r['ate']:.4f} | {r['rpe']:.4f} | {' | '.join(cells)} |")
+        ties = {label: [k.upper() for k, (mean, se) in stats.items() if se is not None and abs(mean) < se]
+                for label, stats in paired.items()}
+        _print_verdicts(pooled, ties)
 
 
-def _paired(drives: list[dict[str, dict]], label: str, key: str) -> str:
-    """Mean ± standard error over ``drives`` of the variant's ``key`` minus the input's on the same drive: how far
-    the pooled verdict is from a tie ("-" for the input itself; no error from one drive)."""
-    if label == LOW:
-        return "-"
+def _paired(drives: list[dict[str, dict]], label: str, key: str) -> tuple[float, float | None]:
+    """Mean and standard error (None from one drive) over ``drives`` of the variant's ``key`` minus the input's
+    on the same drive: how far the pooled verdict is from a tie."""
     diff = np.array([d[label][key] - d[LOW][key] for d in drives])
-    se = f" ± {np.std(diff, ddof=1) / np.sqrt(len(diff)):.4f}" if len(diff) > 1 else ""
-    return f"{diff.mean():+.4f}{se}"
+    return float(diff.mean()), float(np.std(diff, ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else None
+
+
+def _format_paired(mean: float, se: float | None) -> str:
+    return f"{mean:+.4f}" + ("" if se is None else f" ± {se:.4f}")
 
 
 def _judges(rows: dict[str, dict]) -> bool:
@@ -239,9 +243,16 @@ def _judges(rows: dict[str, dict]) -> bool:
     return rows[HIGH]["ate"] < rows[LOW]["ate"] and rows[HIGH]["rpe"] < rows[LOW]["rpe"]
 
 
-def _print_verdicts(rows: dict[str, dict]) -> None:
-    print("\nAgainst the input (ATE and RPE no worse, at least 2x its points):\n" +
-          "\n".join(f"- {label} {_verdict(r, rows[LOW])}" for label, r in rows.items() if label not in (HIGH, LOW)))
+def _print_verdicts(rows: dict[str, dict], ties: dict[str, list[str]] | None = None) -> None:
+    """Each variant's verdict (:func:`_verdict`); ``ties``: the metrics (``"ATE"``, ``"RPE"``) of each variant whose
+    pooled difference from the input lies within one standard error of zero, named after its verdict."""
+    lines = []
+    for label, r in rows.items():
+        if label not in (HIGH, LOW):
+            tied = (ties or {}).get(label)
+            note = f" ({' and '.join(tied)} within one standard error of the input's: a tie)" if tied else ""
+            lines.append(f"- {label} {_verdict(r, rows[LOW])}{note}")
+    print("\nAgainst the input (ATE and RPE no worse, at least 2x its points):\n" + "\n".join(lines))
 
 
 def _window(text: str) -> tuple[int | None, int | None]:

@@ -107,3 +107,19 @@ def test_the_placement_option_gives_one_variant_each(tmp_path):
                           "`bilinear_skip` keep=confident (0.7, measured placement)"]
     points = {label: cells[0] for label, cells in rows.items()}
     assert points["`bilinear_skip` keep=all (grid placement)"] == points["`bilinear_skip` keep=all (measured placement)"]
+
+
+def test_the_pooled_tables_give_the_paired_difference_and_name_the_ties(capsys):
+    bench = _bench()
+
+    def drive(ate: float, rpe: float) -> dict:
+        row = lambda a, r: {"points": 2.0, "ate": a, "rpe": r}  # noqa: E731
+        return {bench.HIGH: row(0.01, 0.01), bench.LOW: row(0.1, 0.02), "model": {**row(ate, rpe), "points": 5.0}}
+
+    # ATE 0.02 below the input on every drive (no spread: not a tie); RPE +0.002 and -0.001 (mean +0.0005,
+    # standard error 0.0015: a tie that the point estimate reads as a failure)
+    bench.print_pooled([drive(0.08, 0.022), drive(0.08, 0.019)])
+    text = capsys.readouterr().out.split("## Mean over the")[0]
+    assert "| model | 5 | 0.0800 | 0.0205 | -0.0200 ± 0.0000 | +0.0005 ± 0.0015 |" in text
+    assert "| low-res input (rows 0::4) | 2 | 0.1000 | 0.0200 | - | - |" in text
+    assert "- model fails RPE (RPE within one standard error of the input's: a tie)" in text
