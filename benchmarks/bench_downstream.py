@@ -6,6 +6,7 @@ against the reference: ATE RMSE (m, after rigid alignment) and RPE (m / frame) (
 Variants: the high-res scan, the low-res input (rows ``0::4``), and each model (interpolations, shipped models)
 under each output policy (``keep``: ``all`` or a confidence threshold; the default policy is ``confident``),
 the confident policy with the model's own ground brackets or, with ``--ground-brackets on off``, both ways,
+with the model's own point screen (:mod:`flashsr.screen`) or, with ``--screen model off``, also without it,
 and each policy with its own placement of predicted points or, with ``--placement grid measured``, each
 (:data:`flashsr.infer.PLACEMENTS`).
 
@@ -138,6 +139,9 @@ def main() -> None:
     p.add_argument("--ground-brackets", nargs="+", default=["model"], choices=("model", "on", "off"),
                    help="the confident policy's ground brackets for each model: its own (default), on or off "
                         "(several: one variant each)")
+    p.add_argument("--screen", nargs="+", default=["model"], choices=("model", "off"),
+                   help="the confident policy's point screen for each model that has one (flashsr.screen): its "
+                        "own (default) or none (several: one variant each)")
     p.add_argument("--placement", nargs="+", default=["policy"], choices=("policy", *PLACEMENTS),
                    help="where predicted points go: each policy's own placement (default), or each of these "
                         "(several: one variant each)")
@@ -186,24 +190,34 @@ def bench_drive(spec: str, ups: dict[str, Upsampler], args: argparse.Namespace, 
     low = [keep_rows(s, sensor, 4) for s in scans]
     report(LOW, low, [len(s) for s in low])
     for model, up in ups.items():
-        own = up.ground_brackets
+        own = up.ground_brackets, up.screen
         for placement in args.placement:
             up.placement = None if placement == "policy" else placement
-            for i, brackets in enumerate(args.ground_brackets):  # ground brackets matter to "confident" only
+            for i, (brackets, screen) in enumerate(confident_variants(args, up)):
                 keeps = args.keep if i == 0 else [k for k in args.keep if k == "confident"]
-                up.ground_brackets = own if brackets == "model" else brackets == "on"
+                up.ground_brackets = own[0] if brackets == "model" else brackets == "on"
+                up.screen = own[1] if screen == "model" else None
                 for keep, dense in policy_clouds(up, scans, keeps).items():
                     notes = [str(KEEP_CONFIDENT)] if keep == "confident" else []
-                    notes += [f"ground brackets {brackets}"] if keep == "confident" and brackets != "model" else []
+                    if keep == "confident":
+                        notes += [f"ground brackets {brackets}"] if brackets != "model" else []
+                        notes += ["no screen"] if screen == "off" else []
                     notes += [f"{placement} placement"] if placement != "policy" else []
                     report(f"`{model}` keep={keep}" + (f" ({', '.join(notes)})" if notes else ""), dense,
                            [len(s) for s in low])
-        up.ground_brackets, up.placement = own, None
+        (up.ground_brackets, up.screen), up.placement = own, None
     if not _judges(rows):
         print("\nThe high-res scan itself does not beat the input on ATE and RPE here: this drive cannot "
               "judge an up-sampling.")
     _print_verdicts(rows)
     return rows
+
+
+def confident_variants(args: argparse.Namespace, up: Upsampler) -> list[tuple[str, str]]:
+    """The ``(ground brackets, screen)`` settings of the confident policy to run for ``up``: the first is also
+    each other policy's run; ``--screen off`` adds a variant only for a model that has a screen."""
+    screens = [s for s in args.screen if s == "model" or up.screen is not None] or ["model"]
+    return [(b, s) for s in screens for b in args.ground_brackets]
 
 
 def print_pooled(drives: list[dict[str, dict]]) -> None:

@@ -24,7 +24,9 @@ Decisions:
   benchmark (``benchmarks/bench_downstream.py``, ``benchmarks/README.md`` "Downstream": points that depart from
   the interpolation made KISS-ICP worse even where they were more often right, and confident points off the
   ground and the smoothest surfaces made simulated drives drift); a number emits the points with
-  confidence >= it, departing or not; ``"all"`` emits every prediction. Except with ``"all"``, predicted rows
+  confidence >= it, departing or not; ``"all"`` emits every prediction. Where the model has a point screen
+  (``screen``, :mod:`flashsr.screen`; the shipped VLP-16 and OS1-64 models), ``"confident"`` last drops the kept
+  points that the screen rates likely off the surface by more than 0.1 m. Except with ``"all"``, predicted rows
   outside the input's measured rows (past the sensor's measured vertical field of view) are never emitted.
   Evaluation scores the raw prediction.
 - **Placement** (``placement``, :data:`PLACEMENTS`): where a predicted pixel's point goes. ``"grid"`` puts it on
@@ -68,9 +70,10 @@ from flashsr.io import ScanFileError
 from flashsr.models import create_model, is_learned, list_models, load_model, read_meta
 from flashsr.models.interpolate import BASELINES
 from flashsr.models.mc_dropout import mc_filter, mc_predict
-from flashsr.models.pretrained import shipped_models, weights_path
+from flashsr.models.pretrained import WEIGHTS_DIR, shipped_models, weights_path
 from flashsr.projection import (RangeImage, check_encoding, check_sensor_fit, clip_range, from_network,
                                 point_rows, project, to_network, unproject)
+from flashsr.screen import PointScreen
 from flashsr.sensors import DEFAULT_SENSOR, Sensor, check_factor_offset, get_sensor, sensor_from_dict
 from flashsr.sources.driver_fields import DenseCloud, dense_fields
 from flashsr.surface import edge_pixels
@@ -269,6 +272,9 @@ class Upsampler:
             catalogue's ``ground_brackets``.
         placement: where predicted points go, ``"grid"`` or ``"measured"`` (module docstring); None: the
             policy's (:meth:`placement_of`).
+        screen: the ``"confident"`` policy's point screen (:class:`flashsr.screen.PointScreen`): of the points
+            the policy keeps, it drops those it rates likely off the surface; None: no screen. Shipped models:
+            the catalogue's ``screen`` where it gives one (the VLP-16 and OS1-64 models).
     """
 
     def __init__(self, model: nn.Module, *, sensor: "Sensor | str | dict" = DEFAULT_SENSOR,
@@ -278,7 +284,7 @@ class Upsampler:
                  edge_filter: float | None = None, keep: "str | float" = "confident",
                  confidence: ConfidenceTable = DEFAULT_TABLE,
                  ground_margin_m: float | None = GROUND_MARGIN_M, ground_brackets: bool = False,
-                 placement: str | None = None) -> None:
+                 placement: str | None = None, screen: PointScreen | None = None) -> None:
         self.device = torch.device(device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device {device!r} requested but CUDA is not available")
@@ -290,6 +296,7 @@ class Upsampler:
         self.keep, self.confidence, self.ground_margin_m = keep, confidence, ground_margin_m
         self.ground_brackets = bool(ground_brackets)
         self.placement = placement
+        self.screen = screen
         self.encoding = check_encoding(encoding)
         self.edge_filter = edge_filter
         self._compiled: nn.Module | None = None
@@ -441,9 +448,10 @@ class Upsampler:
 
     @classmethod
     def load(cls, spec: "str | Path", *, device: "str | torch.device" = "cpu", amp: bool = False,
-             sensor: "Sensor | str | dict | None" = None) -> "Upsampler":
+             sensor: "Sensor | str | dict | None" = None, screen: bool = True) -> "Upsampler":
         """``spec``: a checkpoint file (:meth:`from_checkpoint`), the name of a shipped model (its weights,
-        :mod:`flashsr.models.pretrained`) or of a parameter-free baseline (:meth:`from_name`).
+        :mod:`flashsr.models.pretrained`) or of a parameter-free baseline (:meth:`from_name`). ``screen=False``
+        leaves a shipped model's point screen unread (``benchmarks/train_screen.py`` trains a new one).
 
         A learned registry name without shipped weights raises ``ValueError`` (it would predict noise).
         """
@@ -456,6 +464,8 @@ class Upsampler:
                 up.confidence = ConfidenceTable.from_dict(table)
             up.ground_margin_m = shipped_models()[name].get("ground_margin_m", GROUND_MARGIN_M)
             up.ground_brackets = bool(shipped_models()[name].get("ground_brackets", False))
+            if screen and (entry := shipped_models()[name].get("screen")) is not None:
+                up.screen = PointScreen.load(WEIGHTS_DIR / entry["file"], entry["threshold"])
             return up
         if name in BASELINES:
             return cls.from_name(name, device=device, amp=amp, sensor=sensor or DEFAULT_SENSOR)
@@ -535,7 +545,8 @@ class Upsampler:
         with the measured rows of ``low_m`` ``(B, h, W)`` copied back (std 0, confidence 1 there)."""
         pred = clip_range(raw, *self.output_range(sensor)).cpu().numpy()
         kind = bracket_kind(low_m, self.factor, self.offset)
-        departs = departs_from(pred, self.interpolation(low_m))
+        interp = self.interpolation(low_m)
+        departs = departs_from(pred, interp)
         confidence = self.confidence.lookup(kind, departs)
         keep = self.keep if keep is None else keep
         threshold = keep_threshold(keep)
@@ -549,6 +560,8 @@ class Upsampler:
                     drop &= departs | ~ground_brackets(low_m, sensor or self.sensor, self.factor, self.offset)
             pred[drop] = 0.0
         pred[:, self.offset::self.factor] = low_m
+        if keep == "confident" and self.screen is not None:
+            pred[self.screen.drops(low_m, pred, interp, sensor or self.sensor, self.factor, self.offset)] = 0.0
         confidence[pred <= 0] = 0.0
         if std is not None:
             std = std.cpu().numpy()

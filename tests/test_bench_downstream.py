@@ -98,6 +98,15 @@ def test_the_ground_brackets_option_gives_one_confident_variant_each(tmp_path):
     assert points[on] > points[off]
 
 
+def test_the_screen_option_adds_an_unscreened_variant_for_a_model_with_a_screen(tmp_path):
+    rows = _model_rows(_run(tmp_path, "--drives", "sim:1:3", "--models", "tulip_tiny_vlp16", "bilinear_skip",
+                            "--keep", "confident", "--screen", "model", "off"))
+    screened, unscreened = "`tulip_tiny_vlp16` keep=confident (0.7)", "`tulip_tiny_vlp16` keep=confident (0.7, no screen)"
+    assert list(rows) == [screened, unscreened, "`bilinear_skip` keep=confident (0.7)"]  # bilinear_skip: no screen
+    points = {label: float(cells[0].replace(",", "")) for label, cells in rows.items()}
+    assert points[screened] < points[unscreened]
+
+
 def test_the_placement_option_gives_one_variant_each(tmp_path):
     rows = _model_rows(_run(tmp_path, "--drives", "sim:1:3", "--models", "bilinear_skip", "--keep", "all",
                             "confident", "--placement", "grid", "measured"))

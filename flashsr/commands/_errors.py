@@ -47,8 +47,8 @@ def load_upsampler(spec: str, **kwargs) -> "Upsampler":
 
 
 def add_output_policy(p: argparse.ArgumentParser) -> None:
-    """``--keep``, ``--ground-margin``, ``--ground-brackets``, ``--placement`` and ``--range``: the output policy
-    of :class:`flashsr.infer.Upsampler` (upsample, stream)."""
+    """``--keep``, ``--ground-margin``, ``--ground-brackets``, ``--no-screen``, ``--placement`` and ``--range``: the
+    output policy of :class:`flashsr.infer.Upsampler` (upsample, stream)."""
     from flashsr.confidence import GROUND_MARGIN_M
     from flashsr.infer import KEEP_CONFIDENT, PLACEMENTS
 
@@ -67,6 +67,10 @@ def add_output_policy(p: argparse.ArgumentParser) -> None:
                         f"(both less than {GROUND_MARGIN_M} m above the ground level) that agree with the "
                         "interpolation, whatever their confidence (default: the model's, on for tulip_tiny and "
                         "tulip_tiny_os1-128)")
+    p.add_argument("--no-screen", action="store_true",
+                   help="leave out the model's point screen: the 'confident' policy then also emits the points "
+                        "that the screen rates likely off the surface (flashsr.screen; models with one: "
+                        "tulip_tiny_vlp16, tulip_tiny_os1-64)")
     p.add_argument("--placement", default=None, choices=PLACEMENTS,
                    help="where predicted points go: 'measured' (at the azimuth of the measured points above and "
                         "below them, where the sensor fired; default for every policy but 'all') or 'grid' (on "
@@ -77,7 +81,7 @@ def add_output_policy(p: argparse.ArgumentParser) -> None:
 
 
 def apply_output_policy(upsampler: "Upsampler", args: argparse.Namespace) -> None:
-    """Set ``--keep``, ``--ground-margin``, ``--ground-brackets``, ``--placement`` and ``--range`` on
+    """Set ``--keep``, ``--ground-margin``, ``--ground-brackets``, ``--no-screen``, ``--placement`` and ``--range`` on
     ``upsampler`` (whose setters check them); a value that does not fit is a :class:`UsageError`."""
     try:
         upsampler.keep = args.keep
@@ -90,6 +94,8 @@ def apply_output_policy(upsampler: "Upsampler", args: argparse.Namespace) -> Non
             raise UsageError(f"--ground-margin {args.ground_margin}: {first_line(e)}") from None
     if args.ground_brackets is not None:
         upsampler.ground_brackets = args.ground_brackets == "on"
+    if args.no_screen:
+        upsampler.screen = None
     upsampler.placement = args.placement
     if args.range is not None:
         try:

@@ -36,6 +36,8 @@ def run(args: argparse.Namespace) -> int:
         if "recipe" in entry:
             print(f"  recipe:     {entry['recipe']}")
         print(f"  command:    {entry['command']}\n  cost:       {entry['cost']}")
+        if screen := entry.get("screen"):
+            print(f"  screen:     {screen['file']} (threshold {screen['threshold']}; {screen['command']})")
         for data, scores in entry.get("scores", {}).items():
             print(f"  {data}: {_cells(scores)}")
             for baseline, theirs in entry.get("baselines", {}).get(data, {}).items():

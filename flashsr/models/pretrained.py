@@ -5,6 +5,8 @@ such as ``tulip_tiny_os1-128``) to the flashsr checkpoint shipped for it (``NAME
 carries its own model kwargs, sensor, factor and encoding), with what it was trained on, the command that trained
 it, what training cost, and its scores on real scans measured by ``benchmarks/score_models.py`` (KITTI) and
 ``benchmarks/score_sensors.py`` (Ouster, VLP-16), which rewrite the ``scores`` entries: nothing there is typed in.
+An entry may also name the model's confidence table (``confidence``, ``benchmarks/calibrate_confidence.py``) and
+point screen (``screen``: a safetensors file beside it and a threshold, ``benchmarks/train_screen.py``).
 ``default`` names the model ``flashsr demo`` and the docs use.
 """
 from __future__ import annotations
