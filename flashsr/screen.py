@@ -14,8 +14,8 @@ the point is off by more than ``tolerance_m`` (or has no true return); the polic
 ``threshold``. Each shipped per-sensor model that has one carries its own (catalogue key ``screen``: the
 safetensors file beside the model's weights and the threshold), trained on
 simulated scans of its sensor (never on real ones) by ``benchmarks/train_screen.py``, which also chose its
-threshold from the downstream benchmark. The perceptron is a few hundred numbers, run in numpy: under a
-millisecond per frame.
+threshold from the downstream benchmark. The perceptron is 1,697 numbers; features and perceptron together cost a
+few milliseconds per frame (``benchmarks/README.md``, "Seventh session").
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 from safetensors import safe_open
 from safetensors.numpy import save_file
 
@@ -121,11 +122,12 @@ class PointScreen:
 
     def p_off(self, features: np.ndarray) -> np.ndarray:
         """``(..., F)`` features -> ``(...)`` float32 probability that each point is off."""
-        w1, b1, w2, b2, w3, b3 = self.weights
-        x = np.maximum(np.asarray(features, np.float32) @ w1.T + b1, 0)
-        x = np.maximum(x @ w2.T + b2, 0)
-        logit = (x @ w3.T + b3)[..., 0]
-        return (1.0 / (1.0 + np.exp(-np.clip(logit, -30, 30)))).astype(np.float32)
+        w1, b1, w2, b2, w3, b3 = (torch.from_numpy(np.ascontiguousarray(w)) for w in self.weights)
+        x = torch.from_numpy(np.ascontiguousarray(features, np.float32))
+        with torch.inference_mode():
+            x = torch.relu(torch.nn.functional.linear(x, w1, b1))
+            x = torch.relu(torch.nn.functional.linear(x, w2, b2))
+            return torch.sigmoid(torch.nn.functional.linear(x, w3, b3)[..., 0]).numpy()
 
     def drops(self, low_m: np.ndarray, out_m: np.ndarray, interp_m: np.ndarray, sensor: Sensor, factor: int,
               offset: int = 0) -> np.ndarray:

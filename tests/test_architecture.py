@@ -21,7 +21,7 @@ PACKAGE = Path(flashsr.__file__).parent
 LAYERS: tuple[tuple[str, ...], ...] = (
     # 1 core: plain functions on arrays, scan files, the error types and argument checks
     ("__init__", "errors", "hardware", "checks", "sensors", "io", "projection", "metrics", "surface", "confidence",
-     "viz", "odometry", "flops"),
+     "screen", "viz", "odometry", "flops"),
     # 2 decoders of captures and bags (points and sensors in, no model); the worker-thread helpers
     ("sources", "parallel"),
     # 3 nn modules, registry, checkpoint I/O (models/factory.py) and the shipped weights' table
