@@ -150,6 +150,13 @@ def ground_brackets(low_m: np.ndarray, sensor: Sensor, factor: int, offset: int 
                         factor, offset)
 
 
+def ground_levels(low_m: np.ndarray, sensor: Sensor, factor: int, offset: int = 0) -> np.ndarray:
+    """``(B,)`` metres: the ground level of each frame of ``(B, h, W)`` measured rows ``offset::factor`` of
+    ``sensor`` (:func:`ground_level` of their points; ``-sensor.mount_height_m`` where they are too few)."""
+    low = np.asarray(low_m, np.float64)
+    return _heights(low, sensor, np.arange(offset, sensor.beams, factor)[:low.shape[-2]], 0, 1)[1]
+
+
 def _heights(image: np.ndarray, sensor: Sensor, rows: np.ndarray, offset: int,
              factor: int) -> tuple[np.ndarray, np.ndarray]:
     """Heights (m) of the points of ``(B, len(rows), W)`` range images on ``sensor``'s ``rows``, and each frame's

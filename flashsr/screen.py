@@ -13,9 +13,9 @@ and the interpolation (:func:`screen_features`) and estimates with a two-layer p
 the point is off by more than ``tolerance_m`` (or has no true return); the policy drops the points at or above
 ``threshold``. Each shipped per-sensor model that has one carries its own (catalogue key ``screen``: the
 safetensors file beside the model's weights and the threshold), trained on
-simulated scans of its sensor (never on real ones) by ``benchmarks/train_screen.py``, which also chose its
-threshold from the downstream benchmark. The perceptron is 1,697 numbers; features and perceptron together cost a
-few milliseconds per frame (``benchmarks/README.md``, "Seventh session").
+simulated scans of its sensor (never on real ones) by ``benchmarks/train_screen.py``; the threshold was chosen
+with the downstream benchmark. The perceptron is 1,697 numbers; features and perceptron together cost about 8 ms
+per 64 x 1024 frame on a 2-core CPU (``benchmarks/README.md``, "Seventh session").
 """
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ import torch
 from safetensors import safe_open
 from safetensors.numpy import save_file
 
-from flashsr.confidence import _heights, on_brackets
+from flashsr.confidence import ground_levels
 from flashsr.sensors import Sensor
 
 #: Names of the per-pixel features of :func:`screen_features`, in order.
@@ -86,7 +86,7 @@ def screen_features(low_m: np.ndarray, out_m: np.ndarray, interp_m: np.ndarray, 
                np.where(i > 0, jump[b, np.maximum(i - 1, 0), c], one),
                ((r - offset) % factor) / np.float32(factor)]
     feats += [np.where(inside, v, np.float32(0.0)) for v in bracket]
-    level = _heights(low, sensor, np.arange(offset, sensor.beams, factor)[:h], 0, 1)[1]
+    level = ground_levels(low, sensor, factor, offset)
     elev = np.radians(sensor.row_elevations_deg())[r]
     z = rng * np.sin(elev) + sensor.row_heights_m()[r]
     feats.append(np.clip(z - level[b], -1, 5))
