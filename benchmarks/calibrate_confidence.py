@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import sys
 
@@ -25,7 +24,7 @@ from tqdm import tqdm
 
 from flashsr.confidence import calibrate
 from flashsr.infer import Upsampler, low_res_input
-from flashsr.models.pretrained import CATALOGUE, shipped_models
+from flashsr.models.pretrained import CATALOGUE, shipped_models, write_catalogue
 from flashsr.projection import project
 from flashsr.sensors import Sensor
 from flashsr.simulate import simulate_scan
@@ -68,9 +67,7 @@ def main() -> None:
                 f"{args.seed}..{args.seed + args.frames - 1}",
                 "command": "benchmarks/calibrate_confidence.py " + shlex.join(sys.argv[1:])}
     if args.catalogue:
-        tmp = CATALOGUE.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(cat, indent=1) + "\n")
-        os.replace(tmp, CATALOGUE)
+        write_catalogue(cat)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import sys
 import tempfile
@@ -20,7 +19,7 @@ from pathlib import Path
 from flashsr.cli import main as flashsr
 from flashsr.data import real_data_root
 from flashsr.models.interpolate import BASELINES
-from flashsr.models.pretrained import CATALOGUE
+from flashsr.models.pretrained import CATALOGUE, write_catalogue
 
 REAL = real_data_root()
 SIM_TEST = dict(sensor="hdl64e-kitti", frames=16, seed=2026)  # a seed no training set uses
@@ -90,9 +89,7 @@ def main(argv: list[str] | None = None) -> None:
             cat["models"][name]["scored_with"] = shlex.join(["benchmarks/score_models.py",
                                                              *(argv or sys.argv[1:])])
             print(f"\nwrote the scores of {name} into {CATALOGUE}")
-        tmp = CATALOGUE.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(cat, indent=1) + "\n")
-        os.replace(tmp, CATALOGUE)
+        write_catalogue(cat)
 
 if __name__ == "__main__":
     main()

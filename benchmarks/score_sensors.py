@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import sys
 import tempfile
@@ -35,7 +34,7 @@ from flashsr.infer import Upsampler  # noqa: E402
 from flashsr.io import read_scan  # noqa: E402
 from flashsr.metrics import aggregate, evaluate_frame  # noqa: E402
 from flashsr.models.interpolate import BASELINES  # noqa: E402
-from flashsr.models.pretrained import CATALOGUE  # noqa: E402
+from flashsr.models.pretrained import CATALOGUE, write_catalogue  # noqa: E402
 from flashsr.projection import project  # noqa: E402
 from flashsr.sensors import get_sensor  # noqa: E402
 from flashsr.sources import open_capture, rotation_image  # noqa: E402
@@ -99,9 +98,7 @@ def main(argv: list[str] | None = None) -> None:
             cat["models"][model]["baselines"] = {title: {b: {k: round(v, 4) for k, v in table[b].items()}
                                                          for b in BASELINES}}
             cat["models"][model]["scored_with"] = shlex.join(["benchmarks/score_sensors.py", *(argv or sys.argv[1:])])
-        tmp = CATALOGUE.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(cat, indent=1) + "\n")
-        os.replace(tmp, CATALOGUE)
+        write_catalogue(cat)
         print(f"\nwrote the scores of {', '.join(results)} into {CATALOGUE}")
 
 

@@ -8,8 +8,8 @@ range on its pixel or the full scan has no return there. A two-layer perceptron 
 :func:`flashsr.screen.screen_features` (binary cross-entropy, Adam, seeded). The last drive is held out: its
 share of off points among those kept at the threshold is printed. With ``--catalogue`` the screen is written
 as ``NAME_screen.safetensors`` beside the model's weights and entered into ``flashsr/weights/pretrained.json``
-(key ``screen``) with the threshold given: chosen by the downstream
-benchmark (``benchmarks/bench_downstream.py``), not by this script.
+(key ``screen``) with the threshold given (the tolerance is in the file's metadata): chosen by the
+downstream benchmark (``benchmarks/bench_downstream.py``), not by this script.
 
     .venv/bin/python benchmarks/train_screen.py tulip_tiny_vlp16 --threshold 0.5 [--catalogue]
 """
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import sys
 from pathlib import Path
@@ -30,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from calibrate_confidence import simulated_sensor  # noqa: E402
 
 from flashsr.infer import Upsampler, low_res_input
-from flashsr.models.pretrained import CATALOGUE, WEIGHTS_DIR, shipped_models
+from flashsr.models.pretrained import CATALOGUE, WEIGHTS_DIR, shipped_models, write_catalogue
 from flashsr.projection import project
 from flashsr.screen import TOLERANCE_M, PointScreen, screen_features
 from flashsr.simulate import simulate_scan
@@ -97,12 +96,11 @@ def main() -> None:
         screen.save(WEIGHTS_DIR / file)
         cat = json.loads(CATALOGUE.read_text())
         cat["models"][args.model]["screen"] = {
-            "file": file, "threshold": args.threshold, "tolerance_m": TOLERANCE_M,
+            "file": file, "threshold": args.threshold,
             "trained_on": f"{len(args.seeds) - 1} simulated {simulated_sensor(up.sensor)} drives x {args.frames} "
-            f"frames, seeds {', '.join(map(str, args.seeds[:-1]))} (held out: {args.seeds[-1]})", "command": "benchmarks/train_screen.py " + shlex.join(sys.argv[1:])}
-        tmp = CATALOGUE.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(cat, indent=1) + "\n")
-        os.replace(tmp, CATALOGUE)
+            f"frames, seeds {', '.join(map(str, args.seeds[:-1]))} (held out: {args.seeds[-1]})",
+            "command": "benchmarks/train_screen.py " + shlex.join(sys.argv[1:])}
+        write_catalogue(cat)
 
 
 if __name__ == "__main__":

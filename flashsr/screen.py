@@ -62,11 +62,11 @@ def screen_features(low_m: np.ndarray, out_m: np.ndarray, interp_m: np.ndarray, 
     same row (1 where either is empty); the bracket's relative jump, the roughness across the scan line of its two
     measured rows (image rows ``a < b``), the jumps of the brackets to its left and right and on the next and
     previous image rows (1 past the measured rows); the row's place in its bracket; the point's height above the
-    frame's ground level (:func:`flashsr.confidence.ground_level`) and its horizontal distance. Bracket features are 0 on rows
-    outside the measured ones.
+    frame's ground level (:func:`flashsr.confidence.ground_levels`) and its horizontal distance. Bracket features
+    are 0 on rows outside the measured ones.
     """
     low, out, interp = (np.asarray(x, np.float32) for x in (low_m, out_m, interp_m))
-    nb, h, w = low.shape
+    h, w = low.shape[-2:]
     if where is None:
         where = out > 0
         where[:, offset::factor] = False

@@ -12,6 +12,7 @@ point screen (``screen``: a safetensors file beside it and a threshold, ``benchm
 from __future__ import annotations
 
 import json
+import os
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,15 @@ def catalogue() -> dict[str, Any]:
     whose name is not a registered model's (the per-sensor ``tulip_tiny_os1-128``) says its ``"model"`` and
     ``"sensor"``."""
     return json.loads(CATALOGUE.read_text())
+
+
+def write_catalogue(cat: dict[str, Any]) -> None:
+    """Replace the catalogue with ``cat`` atomically (temp file + rename; the ``benchmarks/`` scripts that measure
+    its entries write it through this), and forget the cached one."""
+    tmp = CATALOGUE.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(cat, indent=1) + "\n")
+    os.replace(tmp, CATALOGUE)
+    catalogue.cache_clear()
 
 
 def shipped_models() -> dict[str, dict[str, Any]]:

@@ -81,3 +81,19 @@ def test_flashsr_models_lists_shipped_models_with_scores(capsys):
     assert main(["models"]) == 0
     out = capsys.readouterr().out
     assert f"default: {default_model()}" in out and "trained on:" in out
+
+
+def test_write_catalogue_replaces_the_file_atomically_and_forgets_the_cached_one(tmp_path, monkeypatch):
+    from flashsr.models import pretrained
+
+    path = tmp_path / "pretrained.json"
+    path.write_text(json.dumps({"default": "a", "models": {}}))
+    monkeypatch.setattr(pretrained, "CATALOGUE", path)
+    pretrained.catalogue.cache_clear()
+    try:
+        assert pretrained.default_model() == "a"
+        pretrained.write_catalogue({"default": "b", "models": {}})
+        assert pretrained.default_model() == "b" and json.loads(path.read_text())["default"] == "b"
+        assert [p.name for p in tmp_path.iterdir()] == ["pretrained.json"]  # no temp file left behind
+    finally:
+        pretrained.catalogue.cache_clear()
